@@ -1,0 +1,172 @@
+"""``duav sim``: run the paper's comparison and present it (table, JSON, PNG figures)."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TextIO
+
+from firmware_py.metrics import UNITS
+from firmware_py.references import REFERENCES
+from hil.plant import PlantParams
+from hil.sim import ControllerConfig, RunRecord, simulate
+
+# The paper's Tables 1 and 2 (RMSE and ITAE per reference and law).
+PAPER = {
+    "tde-ismc": {"a": (0.5223, 0.0254), "b": (0.5226, 0.0252), "c": (1.0319, 0.0465), "d": (4.2562, 0.1311)},
+    "smc": {"a": (0.9967, 0.0384), "b": (2.5176, 0.0825), "c": (24.6861, 1.3234), "d": (37.5185, 2.0241)},
+}
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    records: list[RunRecord]
+    wall_s: float
+    steps: int
+
+    @property
+    def steps_per_s(self) -> float:
+        return self.steps / self.wall_s if self.wall_s > 0 else math.inf
+
+
+def sweep(
+    laws: Sequence[str],
+    references: Sequence[str],
+    params: PlantParams,
+    controller: ControllerConfig,
+    *,
+    duration_s: float | None = None,
+    wire: bool = False,
+    progress: TextIO | None = None,
+) -> SweepResult:
+    """Both laws on all references with unchanged gains; ``progress`` gets a one-line progress bar."""
+    t0 = time.perf_counter()
+    records: list[RunRecord] = []
+    for i, law in enumerate(laws):
+        def show(frac: float, i: int = i, law: str = law) -> None:
+            if progress is not None:
+                done = (i + frac) / len(laws)
+                progress.write(f"\rsimulating {law:8s} [{'#' * int(30 * done):30s}] {100 * done:5.1f} %")
+                progress.flush()
+        records += simulate(law, references, params, controller, duration_s=duration_s, wire=wire, progress=show)
+    if progress is not None:
+        progress.write("\n")
+    wall = time.perf_counter() - t0
+    return SweepResult(records, wall, sum(len(r.t_s) for r in records))
+
+
+def _num(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def result_rows(records: Sequence[RunRecord]) -> list[dict[str, object]]:
+    rows = []
+    for r in records:
+        m = r.metrics()
+        rows.append({
+            "reference": r.reference, "law": r.law,
+            "rmse": _num(m.rmse), "itae": _num(m.itae), "iae": _num(m.iae),
+            "max_abs_error": _num(m.max_abs_error), "control_tv": _num(m.control_tv),
+            "saturated_share": m.saturated_share, "horizon_s": m.horizon_s,
+            "rmse_true": _num(r.rmse_true()), "diverged": r.diverged,
+        })
+    return rows
+
+
+def as_json(result: SweepResult, settings: dict[str, object]) -> str:
+    paper = {law: {ref: {"rmse": v[0], "itae": v[1]} for ref, v in refs.items()} for law, refs in PAPER.items()}
+    units = dict(UNITS, rmse_true="deg (true yaw, not the measured one)")
+    return json.dumps({
+        "results": result_rows(result.records),
+        "paper": paper,
+        "units": units,
+        "settings": settings,
+        "benchmark": {"wall_s": result.wall_s, "steps": result.steps, "steps_per_s": result.steps_per_s},
+    })
+
+
+def table(result: SweepResult) -> str:
+    head = (f"{'ref':3s} {'law':8s} {'RMSE':>9s} {'paper':>8s} {'ITAE':>10s} {'paper':>8s} {'IAE':>9s} "
+            f"{'max|e|':>8s} {'ctrl TV':>10s} {'sat':>5s}  diverged")
+    lines = [head, "-" * len(head)]
+    for row in result_rows(result.records):
+        p = PAPER.get(str(row["law"]), {}).get(str(row["reference"]), (math.nan, math.nan))
+
+        def f(x: object, w: int, d: int) -> str:
+            return f"{x:{w}.{d}f}" if isinstance(x, float) else f"{'-':>{w}s}"
+        lines.append(
+            f"{row['reference']!s:3s} {row['law']!s:8s} {f(row['rmse'], 9, 4)} {p[0]:8.4f} {f(row['itae'], 10, 2)} "
+            f"{p[1]:8.4f} {f(row['iae'], 9, 3)} {f(row['max_abs_error'], 8, 3)} {f(row['control_tv'], 10, 1)} "
+            f"{row['saturated_share']:5.2f}  {'YES' if row['diverged'] else 'no'}"
+        )
+    lines.append("units: RMSE, max|e| deg; ITAE deg*s^2; IAE deg*s; ctrl TV deg (4 rudders); sat = share of samples")
+    lines.append(f"{len(result.records)} runs, {result.steps} steps in {result.wall_s:.3f} s "
+                 f"({result.steps_per_s:,.0f} steps/s)")
+    return "\n".join(lines)
+
+
+def plot(records: Sequence[RunRecord], out_dir: Path) -> list[Path]:
+    """Figures equivalent to the paper's Figs. 3–18: tracking, error, and the four rudder commands."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    by_ref: dict[str, list[RunRecord]] = {}
+    for r in records:
+        by_ref.setdefault(r.reference, []).append(r)
+    for ref, runs in by_ref.items():
+        spec = REFERENCES.get(ref)
+        title = f"reference ({ref})" + (f": {spec.description}" if spec else "")
+        for kind in ("tracking", "error"):
+            fig, ax = plt.subplots(figsize=(8, 4))
+            if kind == "tracking":
+                ax.plot(runs[0].t_s, runs[0].yaw_ref_deg, "k--", label="reference")
+            for r in runs:
+                y = r.yaw_meas_deg if kind == "tracking" else r.yaw_ref_deg - r.yaw_meas_deg
+                ax.plot(r.t_s, y, label=r.law.upper())
+            ax.set_xlabel("time [s]")
+            ax.set_ylabel("yaw [deg]" if kind == "tracking" else "yaw error [deg]")
+            ax.set_title(f"{kind} — {title}")
+            ax.grid(True)
+            ax.legend()
+            path = out_dir / f"{kind}_{ref}.png"
+            fig.tight_layout()
+            fig.savefig(path, dpi=100)
+            plt.close(fig)
+            written.append(path)
+        for r in runs:
+            fig, axes = plt.subplots(4, 1, figsize=(8, 7), sharex=True)
+            for i, ax in enumerate(axes):
+                ax.plot(r.t_s, r.rudder_deg[:, i], lw=0.6)
+                ax.set_ylabel(f"rudder {i + 1} [deg]")
+                ax.grid(True)
+            axes[-1].set_xlabel("time [s]")
+            axes[0].set_title(f"rudder_cmd of {r.law.upper()} — {title}")
+            path = out_dir / f"rudder_cmd_{r.law}_{ref}.png"
+            fig.tight_layout()
+            fig.savefig(path, dpi=100)
+            plt.close(fig)
+            written.append(path)
+    return written
+
+
+def references_table() -> str:
+    lines = ["| ref | kind | amplitude [deg] | period [s] | frequency [Hz] | ramp [s] | horizon [s] | note |",
+             "|---|---|---|---|---|---|---|---|"]
+    for s in REFERENCES.values():
+        ramp = f"{s.ramp_s:g}" if s.kind == "trapezium" else "-"
+        lines.append(f"| {s.name} | {s.kind} | {s.amplitude_deg:g} | {s.period_s:g} | {s.frequency_hz:g} | {ramp} | "
+                     f"{s.horizon_s:g} | {s.description} |")
+    return "\n".join(lines)
+
+
+def write(stream: TextIO, text: str) -> None:
+    stream.write(text + ("\n" if not text.endswith("\n") else ""))
+
