@@ -98,6 +98,97 @@ def run_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_bus_args(p: argparse.ArgumentParser, default_interface: str = "socketcan") -> None:
+    p.add_argument("--interface", default=default_interface,
+                   help=f"python-can interface: socketcan, virtual, ... (default: {default_interface})")
+    p.add_argument("--channel", default="vcan0", help="bus channel, e.g. vcan0 or can0 (default: vcan0)")
+    p.add_argument("--bitrate", type=int, default=1_000_000, help="bit rate [bit/s] (default: 1000000)")
+
+
+def open_bus(args: argparse.Namespace):  # noqa: ANN201 - can.BusABC
+    import can
+
+    kwargs = {"receive_own_messages": False}
+    if args.interface not in ("socketcan", "virtual"):
+        kwargs["bitrate"] = args.bitrate
+    try:
+        return can.Bus(interface=args.interface, channel=args.channel, **kwargs)
+    except (OSError, can.CanError, ValueError, ImportError) as exc:
+        raise ValueError(f"cannot open {args.interface} bus {args.channel!r}: {exc}") from None
+
+
+def setup_logging(verbose: bool = False) -> None:
+    import logging
+
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def add_controller(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "controller",
+        help="run the fixed-rate controller task on a CAN bus",
+        description="The yaw controller as it runs on a companion computer: reads YAW_FEEDBACK, "
+        "YAW_SETPOINT and CTRL_CMD, sends RUDDER_CMD every tick and CTRL_STATUS every 20 ms. Flags override "
+        "the TOML file (see firmware_py/config.py for its keys and ranges). SIGINT/SIGTERM stop it cleanly.",
+    )
+    add_bus_args(p)
+    p.add_argument("--rate-hz", type=float, help="control rate [Hz] (default: 1000)")
+    p.add_argument("--law", choices=LAW_NAMES, help="control law until a CTRL_CMD says otherwise (default: tde-ismc)")
+    p.add_argument("--timing", choices=("timer", "feedback"),
+                   help="timer: own real-time deadlines; feedback: one step per valid YAW_FEEDBACK (lockstep)")
+    p.add_argument("--feedback-timeout-ms", type=float, help="feedback timeout before FAILSAFE [ms] (default: 20)")
+    p.add_argument("--rudder-limit", type=float, metavar="DEG", help="rudder deflection limit [deg] (default: 35)")
+    p.add_argument("--rudder-rate-limit", metavar="DEG_S", help="rudder rate limit [deg/s] or inf (default: 400)")
+    p.add_argument("--autostart", action="store_true", help="arm and track at boot without waiting for CTRL_CMD")
+    p.add_argument("--duration", type=_positive, metavar="S", help="stop after S seconds (default: run until signalled)")
+    p.add_argument("--config", metavar="FILE.toml", help="TOML configuration file")
+    p.add_argument("--verbose", action="store_true", help="debug logging")
+    p.set_defaults(func=run_controller)
+
+
+def run_controller(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from firmware_py import config
+    from firmware_py.node import ControllerNode
+
+    settings = config.build(
+        Path(args.config) if args.config else None,
+        rate_hz=args.rate_hz, law=args.law, timing=args.timing, feedback_timeout_ms=args.feedback_timeout_ms,
+        rudder_deg=args.rudder_limit, rudder_rate_deg_s=args.rudder_rate_limit,
+    )
+    setup_logging(args.verbose)
+    node = ControllerNode(open_bus(args), settings, autostart=args.autostart)
+    node.install_signal_handlers()
+    node.run(settings.timing, args.duration)
+    return 0
+
+
+def add_decode(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("decode", help="decode a candump/asc/blf log with the E2E verdict of every frame",
+                       description="Decode every frame of a CAN log (candump -L .log, .asc, .blf) against "
+                       "dbc/duav.dbc and print its signals and E2E verdict (ok, ok (n lost), or the reason).")
+    p.add_argument("log", metavar="LOG", help="the log file")
+    p.set_defaults(func=lambda a: __import__("firmware_py.logdecode", fromlist=["main_decode"]).main_decode(a.log))
+
+
+def add_busload(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("busload", help="worst-case bus load of the contract at a given rate and bit rate")
+    p.add_argument("--rate-hz", type=_positive, default=1000.0, help="control rate [Hz] (default: 1000)")
+    p.add_argument("--bitrate", type=int, default=1_000_000, help="bit rate [bit/s] (default: 1000000)")
+    p.set_defaults(func=run_busload)
+
+
+def run_busload(args: argparse.Namespace) -> int:
+    from firmware_py import busload
+
+    rates = busload.nominal_rates(args.rate_hz, args.rate_hz)
+    print(f"control at {args.rate_hz:g} Hz, setpoint at {args.rate_hz:g} Hz, bit rate {args.bitrate} bit/s")
+    print(busload.format_table(rates, args.bitrate))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="duav",
@@ -106,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     add_sim(sub)
+    add_controller(sub)
+    add_decode(sub)
+    add_busload(sub)
     return parser
 
 

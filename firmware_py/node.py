@@ -1,0 +1,177 @@
+"""``duav controller``: the fixed-rate firmware task on a python-can bus (the imperative shell).
+
+One process, one bus, one task. Per tick: drain received frames without blocking (each through the E2E
+decoder into ``ControllerCore``), run ``ControllerCore.tick``, send its frames. Send errors and error
+frames are counted (``BUS_ERROR``) and never escape; the task keeps its rate. SIGINT/SIGTERM stop the loop;
+then a neutral ``RUDDER_CMD`` and a final ``CTRL_STATUS`` are sent, the bus is closed and a summary logged.
+
+Timing ``timer``: the task's own deadlines (``DeadlineScheduler``). Timing ``feedback``: each valid
+``YAW_FEEDBACK`` triggers exactly one step (the lockstep partner of the plant node); with no feedback for
+the timeout the task falls back to its own period so that FAILSAFE neutral frames keep coming.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from firmware_py.codec import Decoder, Encoder
+from firmware_py.config import ControllerSettings
+from firmware_py.controller import ControllerCore, TickReport
+from firmware_py.messages import Message
+from firmware_py.scheduler import DeadlineScheduler
+
+log = logging.getLogger("duav.controller")
+
+
+@dataclass
+class Summary:
+    ticks: int = 0
+    overruns: int = 0
+    lateness_us: list[float] = field(default_factory=list)
+    cpu_us: list[float] = field(default_factory=list)
+    rejected: dict[str, int] = field(default_factory=dict)
+    lost_frames: int = 0
+    bus_errors: int = 0
+    states_seen: list[str] = field(default_factory=list)
+
+    def percentiles(self, values: list[float]) -> dict[str, float]:
+        if not values:
+            return {"p50": 0.0, "p99": 0.0, "max": 0.0}
+        a = np.asarray(values)
+        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+    def text(self) -> str:
+        lat, cpu = self.percentiles(self.lateness_us), self.percentiles(self.cpu_us)
+        rej = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected.items())) or "none"
+        return (f"ticks {self.ticks}, overruns {self.overruns}, lateness p50 {lat['p50']:.0f} us "
+                f"p99 {lat['p99']:.0f} us max {lat['max']:.0f} us, tick CPU p50 {cpu['p50']:.0f} us "
+                f"p99 {cpu['p99']:.0f} us, rejected frames: {rej}, lost frames {self.lost_frames}, "
+                f"bus errors {self.bus_errors}, states {' -> '.join(self.states_seen)}")
+
+
+class ControllerNode:
+    """Wires a bus, the codec and ``ControllerCore``; ``clock``/``sleep`` are injectable for tests."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        settings: ControllerSettings,
+        *,
+        autostart: bool = False,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.bus = bus
+        self.settings = settings
+        self.clock = clock
+        self.sleep = sleep
+        self.encoder = Encoder()
+        self.decoder = Decoder()
+        self.core = ControllerCore(settings, autostart=autostart, start_s=clock())
+        self.summary = Summary()
+        self.stopping = False
+
+    # -- one tick ---------------------------------------------------------------------------------------
+    def receive(self, frame: can.Message, now_s: float):  # noqa: ANN201 - YawFeedback | None
+        if frame.is_error_frame:
+            self.core.on_bus_error(now_s)
+            log.warning("error frame on the bus: %s", frame)
+        return self.core.on_frame(self.decoder.decode_can(frame), now_s)
+
+    def drain(self, now_s: float) -> None:
+        while (frame := self.bus.recv(timeout=0.0)) is not None:
+            self.receive(frame, now_s)
+
+    def send(self, messages: list[Message], now_s: float) -> None:
+        for msg in messages:
+            try:
+                self.bus.send(self.encoder.encode_can(msg), timeout=0.0)
+            except (can.CanError, OSError) as exc:  # ENOBUFS, buffer full, bus-off: count, keep the rate
+                self.core.on_bus_error(now_s)
+                log.warning("send of %s failed: %s", type(msg).__name__, exc)
+
+    def step(self, now_s: float) -> TickReport:
+        cpu0 = time.thread_time()
+        previous = self.core.state
+        report = self.core.tick(now_s)
+        self.send(report.sent, now_s)
+        self.summary.cpu_us.append((time.thread_time() - cpu0) * 1e6)
+        self.summary.ticks += 1
+        if report.state != previous:
+            log.info("state %s -> %s (faults %s)", previous.name, report.state.name, self.core.faults!r)
+        return report
+
+    # -- the loops --------------------------------------------------------------------------------------
+    def run_timer(self, duration_s: float | None = None) -> None:
+        sched = DeadlineScheduler(self.settings.period_s, spin_s=self.settings.spin_us * 1e-6,
+                                  clock=self.clock, sleep=self.sleep)
+        end = None if duration_s is None else sched.t0 + duration_s
+        while not self.stopping and (end is None or sched.due(sched.index) < end):
+            d = sched.wait_next()
+            if d.missed:
+                self.core.on_overrun(d.missed)
+                log.warning("overrun: %d tick(s) skipped", d.missed)
+            self.core.on_lateness(d.lateness_s)
+            self.summary.lateness_us.append(d.lateness_s * 1e6)
+            self.drain(d.start_s)
+            self.step(d.start_s)
+        self.summary.overruns = sched.overruns
+
+    def run_feedback(self, duration_s: float | None = None) -> None:
+        start = self.clock()
+        period = self.settings.period_s
+        timeout_s = self.settings.feedback_timeout_ms / 1000
+        next_fallback = start + timeout_s
+        while not self.stopping and (duration_s is None or self.clock() - start < duration_s):
+            frame = self.bus.recv(timeout=max(0.0, min(next_fallback - self.clock(), 0.1)))
+            now = self.clock()
+            if frame is not None:
+                if self.receive(frame, now) is not None:
+                    self.step(now)
+                    next_fallback = now + timeout_s
+                    continue
+            if now >= next_fallback:  # no feedback: tick on our own period (FAILSAFE neutral frames)
+                self.drain(now)
+                self.step(now)
+                next_fallback = now + period
+
+    def run(self, timing: str, duration_s: float | None = None) -> Summary:
+        log.info("controller on %s: law %s, %.0f Hz, timing %s", self.bus.channel_info, self.settings.law,
+                 self.settings.rate_hz, timing)
+        try:
+            (self.run_feedback if timing == "feedback" else self.run_timer)(duration_s)
+        finally:
+            self.shutdown()
+        return self.summary
+
+    def shutdown(self) -> None:
+        """Neutral rudders and a final status, then close the bus."""
+        now = self.clock()
+        self.send([self.core.neutral(), self.core.status()], now)
+        s = self.summary
+        s.rejected = {r.value: n for r, n in self.core.rejections.items()}
+        s.lost_frames = self.core.lost_frames
+        s.bus_errors = self.core.bus_error_count
+        s.overruns = max(s.overruns, self.core.overruns)
+        s.states_seen = [st.name for st in self.core.states_seen]
+        try:
+            self.bus.shutdown()
+        except Exception as exc:  # noqa: BLE001 - closing must not hide the summary
+            log.warning("closing the bus failed: %s", exc)
+        log.info("summary: %s", s.text())
+
+    def install_signal_handlers(self) -> None:
+        def stop(signum: int, _frame: object) -> None:
+            log.info("received %s, stopping", signal.Signals(signum).name)
+            self.stopping = True
+        signal.signal(signal.SIGINT, stop)
+        signal.signal(signal.SIGTERM, stop)
+
+
