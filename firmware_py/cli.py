@@ -189,6 +189,124 @@ def run_busload(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_plant(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "plant",
+        help="simulate the vehicle, IMU, servos and flight computer on a CAN bus (the HIL partner)",
+        description="Everything on the bus except the controller. Faults (combinable, --fault NAME=VALUE): "
+        "drop=P (feedback drop probability), delay=MS, stuck=I:DEG (rudder I 1..4 frozen), noise=T0:DUR:STD "
+        "(yaw-rate noise burst, deg/s), kscale=X qscale=X pscale=X (true model = X * nominal), "
+        "silence=T0:DUR (no feedback). Exits 0 after --duration or on SIGINT/SIGTERM.",
+    )
+    add_bus_args(p)
+    p.add_argument("--rate-hz", type=_positive, default=1000.0, help="simulation rate [Hz] (default: 1000)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="be the time master: wait for the RUDDER_CMD answering each feedback")
+    p.add_argument("--plant", choices=("paper", "realistic"), default="paper", help="plant profile (default: paper)")
+    p.add_argument("--reference", choices=REFERENCE_CHOICES, default="c", help="reference (default: c)")
+    p.add_argument("--law", choices=LAW_NAMES, default="tde-ismc", help="law requested by CTRL_CMD (default: tde-ismc)")
+    p.add_argument("--duration", type=_positive, metavar="S", help="simulated seconds (default: the reference's horizon)")
+    p.add_argument("--setpoint-every", type=int, default=1, metavar="N",
+                   help="send YAW_SETPOINT every N samples (default: 1; 2 keeps the bus under 40 %% at 1 kHz)")
+    p.add_argument("--fault", action="append", default=[], metavar="NAME=VALUE", help="inject a fault (repeatable)")
+    p.add_argument("--verbose", action="store_true", help="debug logging")
+    p.set_defaults(func=run_plant)
+
+
+def run_plant(args: argparse.Namespace) -> int:
+    import signal
+
+    from hil import faults
+    from hil.plant import profile
+    from hil.plant_node import PlantNode
+
+    fault_set = faults.parse(args.fault)
+    setup_logging(args.verbose)
+    node = PlantNode(open_bus(args), profile(args.plant), args.reference, args.law, rate_hz=args.rate_hz,
+                     lockstep=args.lockstep, duration_s=args.duration, faults=fault_set,
+                     setpoint_every=args.setpoint_every)
+
+    def stop(_signum: int, _frame: object) -> None:
+        node.stopping = True
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    node.run()
+    return 0
+
+
+def add_hil(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "hil",
+        help="hardware-in-the-loop run: plant and controller on one bus, recorded and scored",
+        description="Start the plant and the controller (separate OS processes on socketcan; threads of this "
+        "process on the virtual bus), record every frame, stop both cleanly, then decode the recording and "
+        "report RMSE, ITAE, control TV, frame counts and rates, E2E errors, feedback->command latency and "
+        "the controller states seen. Default interface: socketcan on vcan0 where the kernel has vcan, else "
+        "the embedded virtual bus.",
+    )
+    p.add_argument("--interface", choices=("socketcan", "virtual"), help="bus (default: socketcan if vcan0, else virtual)")
+    p.add_argument("--channel", default="vcan0", help="socketcan channel (default: vcan0)")
+    p.add_argument("--reference", choices=REFERENCE_CHOICES, default="c", help="reference (default: c)")
+    p.add_argument("--law", choices=LAW_NAMES, default="tde-ismc", help="law (default: tde-ismc)")
+    p.add_argument("--plant", choices=("paper", "realistic"), default="paper", help="plant profile (default: paper)")
+    p.add_argument("--lockstep", action="store_true", help="plant is the time master (deterministic; equals duav sim --wire)")
+    p.add_argument("--rate-hz", type=_positive, default=1000.0, help="rate [Hz] (default: 1000)")
+    p.add_argument("--duration", type=_positive, metavar="S", help="simulated seconds (default: the reference's horizon)")
+    p.add_argument("--fault", action="append", default=[], metavar="NAME=VALUE", help="plant fault (see duav plant --help)")
+    p.add_argument("--log", metavar="FILE", help="keep the bus recording here (.log candump, .asc, .blf)")
+    p.add_argument("--json", action="store_true", help="print one JSON object with the figures")
+    p.add_argument("--plot", metavar="DIR", help="write hil_tracking.png from the recording to DIR")
+    p.set_defaults(func=run_hil_cmd)
+
+
+def run_hil_cmd(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from hil import faults
+    from hil.orchestrate import HilRun, default_interface, run_hil
+    from hil.plot_bus import plot_report
+
+    faults.parse(args.fault)  # refuse bad faults before starting anything
+    interface = args.interface or default_interface()
+    setup_logging()
+    run = HilRun(interface=interface, channel=args.channel, reference=args.reference, law=args.law,
+                 plant=args.plant, lockstep=args.lockstep, duration_s=args.duration, rate_hz=args.rate_hz,
+                 faults=args.fault, log=Path(args.log) if args.log else None)
+    print(f"duav hil: {interface}{' ' + args.channel if interface == 'socketcan' else ''}, reference "
+          f"{args.reference}, law {args.law}, plant {args.plant}, {'lockstep' if args.lockstep else 'real time'}",
+          file=sys.stderr)
+    report, log_path = run_hil(run)
+    if args.plot:
+        print(f"wrote {plot_report(report, Path(args.plot))}", file=sys.stderr)
+    if args.json:
+        print(json.dumps({"interface": interface, "log": str(log_path), **report.as_dict()}))
+    else:
+        print(f"recording: {log_path}")
+        print(report.text())
+    return 0
+
+
+def add_metrics(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("metrics", help="score a recorded run from its candump log",
+                       description="The same report as duav hil, from any candump -L log of a run.")
+    p.add_argument("log", metavar="LOG", help="candump -L log (or .asc/.blf)")
+    p.add_argument("--rate-hz", type=_positive, default=1000.0, help="the run's rate [Hz] (default: 1000)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run_metrics)
+
+
+def run_metrics(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from hil.busmetrics import score_log
+
+    report = score_log(Path(args.log), args.rate_hz)
+    print(json.dumps(report.as_dict()) if args.json else report.text())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="duav",
@@ -200,6 +318,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_controller(sub)
     add_decode(sub)
     add_busload(sub)
+    add_plant(sub)
+    add_hil(sub)
+    add_metrics(sub)
     return parser
 
 

@@ -34,6 +34,8 @@ import numpy as np
 import numpy.typing as npt
 from cantools.database.can import Database, Message, Signal
 
+from firmware_py.quantise import quantise  # re-exported: the codec's rounding, shared with the simulator
+
 _DEFAULT_DBC = Path(__file__).resolve().parent.parent / "dbc" / "duav.dbc"
 DBC_PATH: Path = Path(os.environ.get("DUAV_DBC", str(_DEFAULT_DBC)))
 E2E_ATTRIBUTE = "E2EDataIDs"
@@ -110,16 +112,6 @@ def saturate_signal(message_name: str, signal_name: str, value: float) -> float:
     """Clip ``value`` to the DBC ``[min, max]`` of a signal (for senders that must saturate)."""
     lo, hi = signal_limits(message_name, signal_name)
     return min(max(value, lo), hi)
-
-
-def quantise(value: npt.ArrayLike, scale: float, offset: float = 0.0) -> npt.NDArray[np.float64] | float:
-    """What cantools encode+decode does to ``value``: round-half-even to the raw grid and back.
-
-    Works element-wise on arrays; returns a Python float for a scalar input.
-    """
-    raw = np.round((np.asarray(value, dtype=np.float64) - offset) / scale)
-    out = raw * scale + offset
-    return float(out) if out.ndim == 0 else out
 
 
 def quantise_signal(

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from firmware_py import contract
 from firmware_py.codec import Accepted, Rejected, RejectReason
 from firmware_py.config import ControllerSettings
 from firmware_py.laws import Law as LawImpl
@@ -52,13 +53,12 @@ E2E_REASONS = frozenset({RejectReason.CRC_MISMATCH, RejectReason.STALE_COUNTER, 
 LAW_BY_NAME = {"tde-ismc": Law.TDE_ISMC, "smc": Law.SMC}
 NAME_BY_LAW = {v: k for k, v in LAW_BY_NAME.items()}
 PROFILE_REFERENCE = {Profile.TRAP_A: "a", Profile.TRAP_B: "b", Profile.SINE_C: "c", Profile.SINE_D: "d"}
-U16_MAX = 0xFFFF
-YAW_ERROR_RANGE_DEG = 327.67
 NEUTRAL = (0.0, 0.0, 0.0, 0.0)
 
 
-def _sat16(x: float) -> int:
-    return int(min(max(x, 0), U16_MAX))
+def _sat(signal: str, x: float) -> float:
+    """Saturate a CTRL_STATUS value to its DBC range (counters saturate at the sender)."""
+    return contract.saturate_signal("CTRL_STATUS", signal, x)
 
 
 class BurstMonitor:
@@ -243,15 +243,14 @@ class ControllerCore:
         return TickReport(self.state, command, sent)
 
     def status(self) -> CtrlStatus:
-        err = max(-YAW_ERROR_RANGE_DEG, min(YAW_ERROR_RANGE_DEG, self.yaw_error_deg))
         return CtrlStatus(
             state=self.state,
             faults=self._latched | self.faults,
             law=self.law_id,
-            overruns=_sat16(self.overruns),
-            max_lateness_us=_sat16(self.max_lateness_us),
-            rejected_frames=_sat16(sum(self.rejections.values())),
-            yaw_error_deg=round(err, 2),
+            overruns=int(_sat("OVERRUNS", self.overruns)),
+            max_lateness_us=int(_sat("MAX_LATENESS_US", self.max_lateness_us)),
+            rejected_frames=int(_sat("REJECTED_FRAMES", sum(self.rejections.values()))),
+            yaw_error_deg=_sat("YAW_ERROR", self.yaw_error_deg),
         )
 
     def neutral(self) -> RudderCmd:

@@ -105,7 +105,7 @@ class ControllerNode:
         self.summary.cpu_us.append((time.thread_time() - cpu0) * 1e6)
         self.summary.ticks += 1
         if report.state != previous:
-            log.info("state %s -> %s (faults %s)", previous.name, report.state.name, self.core.faults!r)
+            log.info("state %s -> %s (faults %s)", previous.name, report.state.name, repr(self.core.faults))
         return report
 
     # -- the loops --------------------------------------------------------------------------------------

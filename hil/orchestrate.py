@@ -1,0 +1,172 @@
+"""``duav hil``: plant and controller on one bus, the bus recorded, the run scored from the recording.
+
+On ``socketcan`` the two nodes are separate OS processes (``duav controller`` and ``duav plant``) and this
+process only records the bus with python-can's ``Logger`` (candump ``.log``; ``.asc``/``.blf`` by suffix).
+On ``virtual`` (the embedded default where the kernel has no vcan) the nodes run as threads of this
+process on a python-can virtual bus, recorded the same way. Afterwards the log is decoded and scored
+(``hil.busmetrics``): what actually crossed the bus.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+
+from firmware_py import config
+from firmware_py.node import ControllerNode
+from hil import faults as faults_mod
+from hil.busmetrics import BusReport, score_log
+from hil.plant import PlantParams, profile
+from hil.plant_node import PlantNode
+
+LOCKSTEP_FEEDBACK_TIMEOUT_MS = 5000.0  # in lockstep simulated time stands still while the plant computes
+
+
+@dataclass
+class HilRun:
+    interface: str = "virtual"
+    channel: str = "vcan0"
+    reference: str = "c"
+    law: str = "tde-ismc"
+    plant: str = "paper"
+    lockstep: bool = False
+    duration_s: float | None = None
+    rate_hz: float = 1000.0
+    faults: list[str] = field(default_factory=list)
+    log: Path | None = None
+    startup_timeout_s: float = 120.0
+
+
+def controller_limits(params: PlantParams) -> tuple[float, float]:
+    """The controller's rudder limits for a plant profile: the servo's own, within the RUDDER_CMD range."""
+    return min(params.rudder_limit_deg, config.RUDDER_RANGE_DEG), params.rudder_rate_limit_deg_s
+
+
+def controller_settings(run: HilRun) -> config.ControllerSettings:
+    deflection, rate = controller_limits(profile(run.plant))
+    return config.build(
+        law=run.law, rate_hz=run.rate_hz, timing="feedback" if run.lockstep else "timer",
+        feedback_timeout_ms=LOCKSTEP_FEEDBACK_TIMEOUT_MS if run.lockstep else None,
+        rudder_deg=deflection, rudder_rate_deg_s=rate,
+    )
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "firmware_py.cli", *args]
+
+
+def controller_argv(run: HilRun) -> list[str]:
+    s = controller_settings(run)
+    return _cli("controller", "--interface", run.interface, "--channel", run.channel, "--law", run.law,
+                "--rate-hz", str(run.rate_hz), "--timing", s.timing, "--feedback-timeout-ms",
+                str(s.feedback_timeout_ms), "--rudder-limit", str(s.rudder_deg), "--rudder-rate-limit",
+                "inf" if math.isinf(s.rudder_rate_deg_s) else str(s.rudder_rate_deg_s))
+
+
+def plant_argv(run: HilRun) -> list[str]:
+    argv = ["plant", "--interface", run.interface, "--channel", run.channel, "--reference", run.reference,
+            "--law", run.law, "--plant", run.plant, "--rate-hz", str(run.rate_hz)]
+    if run.lockstep:
+        argv.append("--lockstep")
+    if run.duration_s is not None:
+        argv += ["--duration", str(run.duration_s)]
+    for f in run.faults:
+        argv += ["--fault", f]
+    return _cli(*argv)
+
+
+def _wait_for_frame(bus_reader: can.BufferedReader, frame_id: int, timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        msg = bus_reader.get_message(timeout=0.2)
+        if msg is not None and msg.arbitration_id == frame_id:
+            return True
+    return False
+
+
+def _stop(proc: subprocess.Popen, name: str, timeout_s: float = 30.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        print(f"{name} did not stop within {timeout_s:g} s after SIGTERM; killed", file=sys.stderr)
+        return proc.wait()
+
+
+def run_socketcan(run: HilRun, log_path: Path) -> None:
+    bus = can.Bus(interface="socketcan", channel=run.channel, receive_own_messages=False)
+    reader = can.BufferedReader()
+    logger = can.Logger(str(log_path))
+    notifier = can.Notifier(bus, [logger, reader])
+    controller = subprocess.Popen(controller_argv(run))
+    plant = None
+    try:
+        if not run.lockstep and not _wait_for_frame(reader, 0x300, run.startup_timeout_s):
+            raise RuntimeError(f"the controller sent no CTRL_STATUS within {run.startup_timeout_s:g} s")
+        print("controller up; starting the plant", file=sys.stderr)
+        plant = subprocess.Popen(plant_argv(run))
+        horizon = run.duration_s or 30.0
+        code = plant.wait(timeout=run.startup_timeout_s + 200 * horizon)
+        if code != 0:
+            raise RuntimeError(f"the plant node exited with code {code}")
+    finally:
+        if plant is not None and plant.poll() is None:
+            _stop(plant, "plant")
+        code = _stop(controller, "controller")
+        time.sleep(0.2)  # let the final frames reach the logger
+        notifier.stop()
+        logger.stop()
+        bus.shutdown()
+    if code != 0:
+        raise RuntimeError(f"the controller exited with code {code}")
+
+
+def run_virtual(run: HilRun, log_path: Path) -> None:
+    channel = f"duav-{os.getpid()}-{time.monotonic_ns()}"
+    rec = can.Bus(interface="virtual", channel=channel)
+    logger = can.Logger(str(log_path))
+    notifier = can.Notifier(rec, [logger])
+    ctrl = ControllerNode(can.Bus(interface="virtual", channel=channel), controller_settings(run))
+    timing = ctrl.settings.timing
+    ctrl_thread = threading.Thread(target=ctrl.run, args=(timing,), name="controller", daemon=True)
+    ctrl_thread.start()
+    plant = PlantNode(can.Bus(interface="virtual", channel=channel), profile(run.plant), run.reference, run.law,
+                      rate_hz=run.rate_hz, lockstep=run.lockstep, duration_s=run.duration_s,
+                      faults=faults_mod.parse(run.faults))
+    try:
+        if not run.lockstep:
+            time.sleep(0.05)  # the controller thread is up at once; let it send its first status
+        plant.run()
+    finally:
+        ctrl.stopping = True
+        ctrl_thread.join(timeout=10)
+        time.sleep(0.05)
+        notifier.stop()
+        logger.stop()
+        rec.shutdown()
+
+
+def run_hil(run: HilRun) -> tuple[BusReport, Path]:
+    log_path = run.log or Path(tempfile.mkdtemp(prefix="duav-hil-")) / "run.log"
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    (run_socketcan if run.interface == "socketcan" else run_virtual)(run, log_path)
+    return score_log(log_path, run.rate_hz), log_path
+
+
+def default_interface() -> str:
+    """socketcan where the kernel has a usable vcan0 (creating it when permitted), else the virtual bus."""
+    from hil.vcan_runner import ensure_vcan_native
+
+    return "socketcan" if ensure_vcan_native() else "virtual"
