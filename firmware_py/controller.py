@@ -178,6 +178,8 @@ class ControllerCore:
         return f
 
     def _enter(self, state: CtrlState, now_s: float) -> None:
+        if state == CtrlState.FAILSAFE:
+            self.valid_streak = 0  # recovery counts frames received after the fault
         if state == CtrlState.TRACKING:
             self.law.reset()
             self.tracking_since_s = now_s

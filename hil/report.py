@@ -48,12 +48,16 @@ def sweep(
     records: list[RunRecord] = []
     for i, law in enumerate(laws):
         def show(frac: float, i: int = i, law: str = law) -> None:
-            if progress is not None:
-                done = (i + frac) / len(laws)
+            if progress is None:
+                return
+            done = (i + frac) / len(laws)
+            if progress.isatty():
                 progress.write(f"\rsimulating {law:8s} [{'#' * int(30 * done):30s}] {100 * done:5.1f} %")
-                progress.flush()
+            elif frac in (0.0, 1.0):  # not a terminal: one line per law
+                progress.write(f"simulating {law}: {'start' if frac == 0 else 'done'} ({100 * done:.0f} % of the sweep)\n")
+            progress.flush()
         records += simulate(law, references, params, controller, duration_s=duration_s, wire=wire, progress=show)
-    if progress is not None:
+    if progress is not None and progress.isatty():
         progress.write("\n")
     wall = time.perf_counter() - t0
     return SweepResult(records, wall, sum(len(r.t_s) for r in records))
