@@ -206,8 +206,9 @@ def add_plant(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reference", choices=REFERENCE_CHOICES, default="c", help="reference (default: c)")
     p.add_argument("--law", choices=LAW_NAMES, default="tde-ismc", help="law requested by CTRL_CMD (default: tde-ismc)")
     p.add_argument("--duration", type=_positive, metavar="S", help="simulated seconds (default: the reference's horizon)")
-    p.add_argument("--setpoint-every", type=int, default=1, metavar="N",
-                   help="send YAW_SETPOINT every N samples (default: 1; 2 keeps the bus under 40 %% at 1 kHz)")
+    p.add_argument("--setpoint-every", type=int, metavar="N",
+                   help="send YAW_SETPOINT every N samples (default: 1 in lockstep; 2 in real time, which keeps "
+                   "the worst-case bus load under 40 %% at 1 kHz)")
     p.add_argument("--fault", action="append", default=[], metavar="NAME=VALUE", help="inject a fault (repeatable)")
     p.add_argument("--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=run_plant)
@@ -224,7 +225,7 @@ def run_plant(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
     node = PlantNode(open_bus(args), profile(args.plant), args.reference, args.law, rate_hz=args.rate_hz,
                      lockstep=args.lockstep, duration_s=args.duration, faults=fault_set,
-                     setpoint_every=args.setpoint_every)
+                     setpoint_every=args.setpoint_every or (1 if args.lockstep else 2))
 
     def stop(_signum: int, _frame: object) -> None:
         node.stopping = True

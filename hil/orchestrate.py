@@ -23,11 +23,7 @@ from pathlib import Path
 import can
 
 from firmware_py import config
-from firmware_py.node import ControllerNode
-from hil import faults as faults_mod
 from hil.busmetrics import BusReport, score_log
-from hil.plant import PlantParams, profile
-from hil.plant_node import PlantNode
 
 LOCKSTEP_FEEDBACK_TIMEOUT_MS = 5000.0  # in lockstep simulated time stands still while the plant computes
 
@@ -47,13 +43,14 @@ class HilRun:
     startup_timeout_s: float = 120.0
 
 
-def controller_limits(params: PlantParams) -> tuple[float, float]:
-    """The controller's rudder limits for a plant profile: the servo's own, within the RUDDER_CMD range."""
-    return min(params.rudder_limit_deg, config.RUDDER_RANGE_DEG), params.rudder_rate_limit_deg_s
+# The controller's rudder limits per plant profile: the servo's own, within the RUDDER_CMD range. Kept here
+# as numbers (tests check them against hil.plant.PROFILES) so that this process need not import the plant
+# model (scipy costs tens of seconds in the TCG guest).
+CONTROLLER_LIMITS = {"paper": (config.RUDDER_RANGE_DEG, math.inf), "realistic": (35.0, 400.0)}
 
 
 def controller_settings(run: HilRun) -> config.ControllerSettings:
-    deflection, rate = controller_limits(profile(run.plant))
+    deflection, rate = CONTROLLER_LIMITS[run.plant]
     return config.build(
         law=run.law, rate_hz=run.rate_hz, timing="feedback" if run.lockstep else "timer",
         feedback_timeout_ms=LOCKSTEP_FEEDBACK_TIMEOUT_MS if run.lockstep else None,
@@ -113,10 +110,13 @@ def run_socketcan(run: HilRun, log_path: Path) -> None:
     controller = subprocess.Popen(controller_argv(run))
     plant = None
     try:
-        if not run.lockstep and not _wait_for_frame(reader, 0x300, run.startup_timeout_s):
+        if run.lockstep:  # the plant arms the controller itself once both are up: start both at once
+            plant = subprocess.Popen(plant_argv(run))
+        elif not _wait_for_frame(reader, 0x300, run.startup_timeout_s):
             raise RuntimeError(f"the controller sent no CTRL_STATUS within {run.startup_timeout_s:g} s")
-        print("controller up; starting the plant", file=sys.stderr)
-        plant = subprocess.Popen(plant_argv(run))
+        else:
+            print("controller up; starting the plant", file=sys.stderr)
+            plant = subprocess.Popen(plant_argv(run))
         horizon = run.duration_s or 30.0
         code = plant.wait(timeout=run.startup_timeout_s + 200 * horizon)
         if code != 0:
@@ -134,6 +134,11 @@ def run_socketcan(run: HilRun, log_path: Path) -> None:
 
 
 def run_virtual(run: HilRun, log_path: Path) -> None:
+    from firmware_py.node import ControllerNode
+    from hil import faults as faults_mod
+    from hil.plant import profile
+    from hil.plant_node import PlantNode
+
     channel = f"duav-{os.getpid()}-{time.monotonic_ns()}"
     rec = can.Bus(interface="virtual", channel=channel)
     logger = can.Logger(str(log_path))
@@ -144,7 +149,7 @@ def run_virtual(run: HilRun, log_path: Path) -> None:
     ctrl_thread.start()
     plant = PlantNode(can.Bus(interface="virtual", channel=channel), profile(run.plant), run.reference, run.law,
                       rate_hz=run.rate_hz, lockstep=run.lockstep, duration_s=run.duration_s,
-                      faults=faults_mod.parse(run.faults))
+                      faults=faults_mod.parse(run.faults), setpoint_every=1 if run.lockstep else 2)
     try:
         if not run.lockstep:
             time.sleep(0.05)  # the controller thread is up at once; let it send its first status

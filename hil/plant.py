@@ -27,6 +27,7 @@ transport delay of whole samples.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -106,7 +107,7 @@ def profile(name: str, **overrides: object) -> PlantParams:
     return replace(PROFILES[name], **overrides)  # type: ignore[arg-type]
 
 
-def channel_matrices(params: PlantParams, dt_s: float):  # noqa: ANN201
+def channel_matrices(params: PlantParams, dt_s: float):
     """Continuous (A, B, C) and ZOH-discrete (Ad, Bd) of one channel; C maps state to (yaw, yaw rate)."""
     k = params.k_deg_s2_per_deg * params.k_scale
     q = params.q_per_s * params.q_scale
@@ -151,53 +152,71 @@ class YawPlant:
         self.applied_deg = np.zeros((*self.batch_shape, N_RUDDERS))
         self.steps = 0
         self._rng = np.random.default_rng(self.params.seed)
-        self._history: list[YawMeasurement] = []
-        self.measurement = self._measure()
+        self._history: deque[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]] = deque()
+        self._measured = self._measure()
+
+    @property
+    def measurement(self) -> YawMeasurement:
+        """What the IMU reports now (after noise, quantisation and the transport delay)."""
+        return YawMeasurement(*self._measured)
+
+    @property
+    def measured(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """``measurement`` as a bare (yaw [deg], yaw rate [deg/s]) pair (the simulator's hot path)."""
+        return self._measured
 
     @property
     def yaw_deg(self) -> npt.NDArray[np.float64]:
         """True yaw psi = sum of the components [deg]."""
-        return self.state[..., 0].sum(axis=-1)
+        return np.add.reduce(self.state[..., 0], axis=-1)
 
     @property
     def yaw_rate_deg_s(self) -> npt.NDArray[np.float64]:
-        return self.state[..., 1].sum(axis=-1)
+        return np.add.reduce(self.state[..., 1], axis=-1)
 
     def _servo(self, u_deg: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         p = self.params
-        u = np.clip(np.asarray(u_deg, dtype=float), -p.rudder_limit_deg, p.rudder_limit_deg)
+        u = np.array(u_deg, dtype=float)  # a copy: ``applied_deg`` must not alias the caller's buffer
+        if math.isfinite(p.rudder_limit_deg):  # np.clip is minimum(maximum(.)); skipped for an inf limit
+            u = np.minimum(np.maximum(u, -p.rudder_limit_deg), p.rudder_limit_deg)
         if math.isfinite(p.rudder_rate_limit_deg_s):
             d = p.rudder_rate_limit_deg_s * self.dt_s
-            u = np.clip(u, self.applied_deg - d, self.applied_deg + d)
+            u = np.minimum(np.maximum(u, self.applied_deg - d), self.applied_deg + d)
         if p.stuck_rudder is not None:
-            u = u.copy()
             u[..., p.stuck_rudder] = p.stuck_rudder_deg
         return u
 
     def step(self, rudder_cmd_deg: npt.NDArray[np.float64]) -> YawMeasurement:
         """Hold ``rudder_cmd_deg`` (shape (..., 4)) for one sample; return the new measurement."""
+        return YawMeasurement(*self.advance(rudder_cmd_deg))
+
+    def advance(
+        self, rudder_cmd_deg: npt.NDArray[np.float64]
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """``step`` returning the measurement as a bare (yaw, yaw rate) pair (the simulator's hot path)."""
         u = self._servo(rudder_cmd_deg)
         self.applied_deg = u
         self.state = self.state @ self._AdT + u[..., None] * self._Bd
         self.steps += 1
-        self.measurement = self._measure()
-        return self.measurement
+        self._measured = self._measure()
+        return self._measured
 
-    def _measure(self) -> YawMeasurement:
+    def _measure(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         p = self.params
-        y = (self.state @ self._C.T).sum(axis=-2)  # (..., 2): yaw, yaw rate summed over channels
+        y = np.add.reduce(self.state @ self._C.T, axis=-2)  # (..., 2): yaw, yaw rate summed over channels
         yaw, rate = y[..., 0], y[..., 1]
         if p.yaw_noise_std_deg > 0:
             yaw = yaw + self._rng.normal(0.0, p.yaw_noise_std_deg, np.shape(yaw))
         if p.yaw_rate_noise_std_deg_s > 0:
             rate = rate + self._rng.normal(0.0, p.yaw_rate_noise_std_deg_s, np.shape(rate))
-        m = YawMeasurement(
-            yaw_deg=np.asarray(quantise(yaw, p.yaw_resolution_deg)),
-            yaw_rate_deg_s=np.asarray(quantise(rate, p.yaw_rate_resolution_deg_s)),
-        )
+        if p.yaw_resolution_deg > 0:
+            yaw = np.asarray(quantise(yaw, p.yaw_resolution_deg))
+        if p.yaw_rate_resolution_deg_s > 0:
+            rate = np.asarray(quantise(rate, p.yaw_rate_resolution_deg_s))
+        m = (yaw, rate)
         if p.transport_delay_samples == 0:
             return m
         self._history.append(m)
         if len(self._history) > p.transport_delay_samples + 1:
-            self._history.pop(0)
+            self._history.popleft()
         return self._history[0]

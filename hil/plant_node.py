@@ -199,6 +199,7 @@ class PlantNode:
                 self.send(self.ctrl_cmd(ModeReq.ARM))
             fb = self.feedback(0.0)
             if fb is not None:
+                self.drain(-math.inf)
                 self.send(fb)
                 self.wait_answer(-math.inf)
             n += 1
@@ -213,6 +214,7 @@ class PlantNode:
             t = k * self.dt_s
             if k:
                 self.periodic(k)
+            self.drain(t)  # stale frames (e.g. neutral commands queued while this node started) are not answers
             if k % self.setpoint_every == 0:
                 self.send(self.setpoint(t))
             fb = self.feedback(t)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -46,10 +46,10 @@ WIRE = WireResolution()
 class ControllerConfig:
     """What the controller adds around the law: its limits and the TDE estimate's low-pass."""
 
-    limits: RudderLimits = RudderLimits()
+    limits: RudderLimits = field(default_factory=RudderLimits)
     tde_filter_s: float = DEFAULT_TDE_FILTER_S
-    tde_ismc_gains: TdeIsmcGains = TdeIsmcGains()
-    smc_gains: SmcGains = SmcGains()
+    tde_ismc_gains: TdeIsmcGains = field(default_factory=TdeIsmcGains)
+    smc_gains: SmcGains = field(default_factory=SmcGains)
 
 
 @dataclass
@@ -68,7 +68,8 @@ class RunRecord:
     diverged: bool
 
     def metrics(self) -> metrics_mod.Metrics:
-        return metrics_mod.compute(self.yaw_ref_deg - self.yaw_meas_deg, self.rudder_deg, self.saturated, self.dt_s)
+        error = self.yaw_ref_deg - self.yaw_meas_deg
+        return metrics_mod.compute(error, self.rudder_deg, self.saturated, self.dt_s)
 
     def rmse_true(self) -> float:
         return float(metrics_mod.rmse(self.yaw_ref_deg - self.yaw_true_deg))
@@ -121,28 +122,34 @@ def simulate(
     if wire:
         ref = wire_reference(ref)
     y_meas = np.empty((N, B))
-    y_true = np.empty((N, B))
     u_hist = np.empty((N, B, 4))
     sat_hist = np.empty((N, B, 4), dtype=bool)
+    states = []  # the plant's state arrays (each step makes a new one); the true yaw is summed at the end
     every = max(1, N // 20)
+    # The hot loop uses the array-level entry points (``step_arrays``, ``advance``): the same computation
+    # as ``ctrl.step(YawMeasurement, YawReference)`` / ``plant.step`` without per-step dataclasses.
+    ref_yaw, ref_rate, ref_acc = ref.yaw_deg, ref.yaw_rate_deg_s, ref.yaw_acc_deg_s2
+    ctrl_step, plant_advance, keep_state = ctrl.step_arrays, plant.advance, states.append
     with np.errstate(all="ignore"):
+        yaw, rate = plant.measured
         for k in range(N):
-            m = plant.measurement
-            y_meas[k] = m.yaw_deg
-            y_true[k] = plant.yaw_deg
-            cmd = ctrl.step(m, YawReference(ref.yaw_deg[k], ref.yaw_rate_deg_s[k], ref.yaw_acc_deg_s2[k]))
-            u_hist[k] = cmd.rudder_deg
-            sat_hist[k] = cmd.saturated
-            plant.step(cmd.rudder_deg)
+            y_meas[k] = yaw
+            keep_state(plant.state)
+            sent, _, sat = ctrl_step(yaw, rate, ref_yaw[k], ref_rate[k], ref_acc[k])
+            u_hist[k] = sent
+            sat_hist[k] = sat
+            yaw, rate = plant_advance(sent)
             if progress is not None and k % every == 0:
                 progress(k / N)
+        y_true = np.add.reduce(np.array(states)[..., 0], axis=-1)  # (N, B), = plant.yaw_deg at each step
     if progress is not None:
         progress(1.0)
     out = []
     for b, spec in enumerate(specs):
         n = n_steps[b]
         yt = y_true[:n, b]
-        diverged = bool(not np.all(np.isfinite(yt)) or np.max(np.abs(np.nan_to_num(yt, nan=math.inf))) > DIVERGED_YAW_DEG)
+        diverged = bool(not np.all(np.isfinite(yt))
+                        or np.max(np.abs(np.nan_to_num(yt, nan=math.inf))) > DIVERGED_YAW_DEG)
         out.append(RunRecord(spec.name, law, dt_s, t[:n], ref.yaw_deg[:n, b], y_meas[:n, b], yt,
                              u_hist[:n, b], sat_hist[:n, b], diverged))
     return out

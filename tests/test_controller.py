@@ -329,3 +329,12 @@ def test_yaw_feedback_with_invalid_status_is_not_used(rig: Rig) -> None:
         rig.tick()
     assert rig.node.core.state == CtrlState.FAILSAFE
     _ = encode_frame  # the codec's pure encoder is used by other tests; keep the import honest
+
+
+def test_hil_controller_limits_match_the_plant_profiles() -> None:
+    from hil.orchestrate import CONTROLLER_LIMITS
+    from hil.plant import PROFILES
+
+    for name, params in PROFILES.items():
+        assert CONTROLLER_LIMITS[name] == (min(params.rudder_limit_deg, config.RUDDER_RANGE_DEG),
+                                           params.rudder_rate_limit_deg_s)

@@ -1,0 +1,102 @@
+"""The README's two commands, runnable on a fresh clone (standard library only until installed).
+
+``python3 -m hil.bootstrap demo``  installs the project, then runs the HIL demo: ``duav hil`` on vcan0
+                                   where the kernel has vcan, else on the embedded virtual bus (lockstep).
+``python3 -m hil.bootstrap test``  installs the project with its test extras, runs every host test, then
+                                   every ``vcan`` test on a real vcan0 (natively, or inside one virtme-ng
+                                   VM boot, installing qemu, a Debian kernel, can-utils and virtme-ng),
+                                   and ends with one line ``N passed, N failed, N skipped``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+VCAN_TESTS = ["tests/test_vcan_smoke.py", "tests/test_hil_vcan.py"]
+
+
+def say(text: str) -> None:
+    print(f"[bootstrap] {text}", file=sys.stderr, flush=True)
+
+
+def pip_install(extras: str) -> None:
+    say(f"pip install -e .[{extras}]")
+    cmd = [sys.executable, "-m", "pip", "install", "--disable-pip-version-check", "-q", "-e", f".[{extras}]"]
+    subprocess.run(cmd, cwd=ROOT, check=True)
+
+
+def run_pytest(argv: list[str]) -> tuple[int, dict[str, int]]:
+    """Run a pytest command, stream its output, and count its closing line."""
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert proc.stdout is not None
+    counts: dict[str, int] = {}
+    for line in proc.stdout:
+        sys.stdout.write(line)
+        sys.stdout.flush()
+        if re.match(r"^=+ .*(passed|failed|error|skipped|no tests ran).* in [\d.]+s", line.strip()):
+            counts = {k: int(n) for n, k in re.findall(r"(\d+) (passed|failed|errors?|skipped|xfailed|xpassed)", line)}
+    return proc.wait(), counts
+
+
+def test(args: argparse.Namespace) -> int:
+    pip_install("test,vm")
+    totals: dict[str, int] = {}
+    host_code, host = run_pytest([sys.executable, "-m", "pytest", "-m", "not vcan", "-q", "-p", "no:cacheprovider"])
+    for k, v in host.items():
+        totals[k] = totals.get(k, 0) + v
+    runner = [sys.executable, "-m", "hil.vcan_runner", "--timeout", str(args.vcan_timeout), "--"]
+    vcan_code, vcan = run_pytest([*runner, sys.executable, "-m", "pytest", "-m", "vcan", "-q", "-s",
+                                  "-p", "no:cacheprovider", *VCAN_TESTS])
+    for k, v in vcan.items():
+        totals[k] = totals.get(k, 0) + v
+    failed = totals.get("failed", 0) + totals.get("error", 0) + totals.get("errors", 0)
+    if not vcan:
+        say(f"the vcan tests did not report (runner exit {vcan_code})")
+        failed += 1
+    print(f"host tests: {host}; vcan tests: {vcan}")
+    print(f"{totals.get('passed', 0)} passed, {failed} failed, {totals.get('skipped', 0)} skipped")
+    return 0 if host_code == 0 and vcan_code == 0 and failed == 0 else 1
+
+
+def demo(args: argparse.Namespace) -> int:
+    pip_install("test")
+    sys.path.insert(0, str(ROOT))
+    from hil.vcan_runner import ensure_vcan_native
+
+    out = ROOT / "out" / "demo"
+    native = ensure_vcan_native()
+    interface = "socketcan" if native else "virtual"
+    say(f"HIL demo on {'vcan0 (SocketCAN)' if native else 'the embedded virtual bus (no vcan in this kernel)'}")
+    code = 0
+    for law in ("tde-ismc", "smc"):
+        cmd = [sys.executable, "-m", "firmware_py.cli", "hil", "--interface", interface, "--reference",
+               args.reference, "--law", law, "--log", str(out / f"{law}.log"), "--plot", str(out / law)]
+        if not native:
+            cmd.append("--lockstep")  # one process holds both nodes: lockstep keeps the timing honest
+        say(" ".join(cmd[2:]))
+        code |= subprocess.run(cmd, cwd=ROOT).returncode
+    say(f"recordings and plots in {out}; decode one with: duav decode {out / 'tde-ismc.log'} | head")
+    return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python3 -m hil.bootstrap", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("test", help="install and run every test (host, then vcan natively or in a VM)")
+    t.add_argument("--vcan-timeout", type=float, default=2400, help="limit of the vcan run incl. VM boot [s]")
+    t.set_defaults(func=test)
+    d = sub.add_parser("demo", help="install and run the HIL demo")
+    d.add_argument("--reference", default="c", choices=("a", "b", "c", "d"), help="reference (default: c)")
+    d.set_defaults(func=demo)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
