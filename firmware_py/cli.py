@@ -31,7 +31,7 @@ def _non_negative(text: str) -> float:
     return value
 
 
-def _choices_or_all(choices: Sequence[str]):  # noqa: ANN202
+def _choices_or_all(choices: Sequence[str]):
     def parse(text: str) -> list[str]:
         if text == "all":
             return list(choices)
@@ -56,7 +56,8 @@ def add_sim(sub: argparse._SubParsersAction) -> None:
                    help="tde-ismc, smc or all (default: all)")
     p.add_argument("--plant", choices=("paper", "realistic"), default="paper", help="plant profile (default: paper)")
     p.add_argument("--duration", type=_positive, metavar="S", help="horizon in s (default: each reference's own)")
-    p.add_argument("--lag", choices=("actuator", "sensor", "none"), help="where the 1/(s+1) lag sits (default: actuator)")
+    p.add_argument("--lag", choices=("actuator", "sensor", "none"),
+                   help="where the 1/(s+1) lag sits (default: actuator)")
     p.add_argument("--tde-filter", type=_non_negative, metavar="S",
                    help="TDE estimate low-pass time constant in s; 0 = eq. (6) literally (default: 1.0)")
     p.add_argument("--gain-units", choices=("rad", "deg"), default="rad",
@@ -105,7 +106,7 @@ def add_bus_args(p: argparse.ArgumentParser, default_interface: str = "socketcan
     p.add_argument("--bitrate", type=int, default=1_000_000, help="bit rate [bit/s] (default: 1000000)")
 
 
-def open_bus(args: argparse.Namespace):  # noqa: ANN201 - can.BusABC
+def open_bus(args: argparse.Namespace):
     import can
 
     kwargs = {"receive_own_messages": False}
@@ -141,7 +142,8 @@ def add_controller(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rudder-limit", type=float, metavar="DEG", help="rudder deflection limit [deg] (default: 35)")
     p.add_argument("--rudder-rate-limit", metavar="DEG_S", help="rudder rate limit [deg/s] or inf (default: 400)")
     p.add_argument("--autostart", action="store_true", help="arm and track at boot without waiting for CTRL_CMD")
-    p.add_argument("--duration", type=_positive, metavar="S", help="stop after S seconds (default: run until signalled)")
+    p.add_argument("--duration", type=_positive, metavar="S",
+                   help="stop after S seconds (default: run until signalled)")
     p.add_argument("--config", metavar="FILE.toml", help="TOML configuration file")
     p.add_argument("--verbose", action="store_true", help="debug logging")
     p.set_defaults(func=run_controller)
@@ -205,7 +207,8 @@ def add_plant(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant", choices=("paper", "realistic"), default="paper", help="plant profile (default: paper)")
     p.add_argument("--reference", choices=REFERENCE_CHOICES, default="c", help="reference (default: c)")
     p.add_argument("--law", choices=LAW_NAMES, default="tde-ismc", help="law requested by CTRL_CMD (default: tde-ismc)")
-    p.add_argument("--duration", type=_positive, metavar="S", help="simulated seconds (default: the reference's horizon)")
+    p.add_argument("--duration", type=_positive, metavar="S",
+                   help="simulated seconds (default: the reference's horizon)")
     p.add_argument("--setpoint-every", type=int, metavar="N",
                    help="send YAW_SETPOINT every N samples (default: 1 in lockstep; 2 in real time, which keeps "
                    "the worst-case bus load under 40 %% at 1 kHz)")
@@ -245,15 +248,19 @@ def add_hil(sub: argparse._SubParsersAction) -> None:
         "the controller states seen. Default interface: socketcan on vcan0 where the kernel has vcan, else "
         "the embedded virtual bus.",
     )
-    p.add_argument("--interface", choices=("socketcan", "virtual"), help="bus (default: socketcan if vcan0, else virtual)")
+    p.add_argument("--interface", choices=("socketcan", "virtual"),
+                   help="bus (default: socketcan if vcan0, else virtual)")
     p.add_argument("--channel", default="vcan0", help="socketcan channel (default: vcan0)")
     p.add_argument("--reference", choices=REFERENCE_CHOICES, default="c", help="reference (default: c)")
     p.add_argument("--law", choices=LAW_NAMES, default="tde-ismc", help="law (default: tde-ismc)")
     p.add_argument("--plant", choices=("paper", "realistic"), default="paper", help="plant profile (default: paper)")
-    p.add_argument("--lockstep", action="store_true", help="plant is the time master (deterministic; equals duav sim --wire)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="plant is the time master (deterministic; equals duav sim --wire)")
     p.add_argument("--rate-hz", type=_positive, default=1000.0, help="rate [Hz] (default: 1000)")
-    p.add_argument("--duration", type=_positive, metavar="S", help="simulated seconds (default: the reference's horizon)")
-    p.add_argument("--fault", action="append", default=[], metavar="NAME=VALUE", help="plant fault (see duav plant --help)")
+    p.add_argument("--duration", type=_positive, metavar="S",
+                   help="simulated seconds (default: the reference's horizon)")
+    p.add_argument("--fault", action="append", default=[], metavar="NAME=VALUE",
+                   help="plant fault (see duav plant --help)")
     p.add_argument("--log", metavar="FILE", help="keep the bus recording here (.log candump, .asc, .blf)")
     p.add_argument("--json", action="store_true", help="print one JSON object with the figures")
     p.add_argument("--plot", metavar="DIR", help="write hil_tracking.png from the recording to DIR")

@@ -79,7 +79,7 @@ class ControllerNode:
         self.stopping = False
 
     # -- one tick ---------------------------------------------------------------------------------------
-    def receive(self, frame: can.Message, now_s: float):  # noqa: ANN201 - YawFeedback | None
+    def receive(self, frame: can.Message, now_s: float):
         if frame.is_error_frame:
             self.core.on_bus_error(now_s)
             log.warning("error frame on the bus: %s", frame)
@@ -132,11 +132,10 @@ class ControllerNode:
         while not self.stopping and (duration_s is None or self.clock() - start < duration_s):
             frame = self.bus.recv(timeout=max(0.0, min(next_fallback - self.clock(), 0.1)))
             now = self.clock()
-            if frame is not None:
-                if self.receive(frame, now) is not None:
-                    self.step(now)
-                    next_fallback = now + timeout_s
-                    continue
+            if frame is not None and self.receive(frame, now) is not None:
+                self.step(now)
+                next_fallback = now + timeout_s
+                continue
             if now >= next_fallback:  # no feedback: tick on our own period (FAILSAFE neutral frames)
                 self.drain(now)
                 self.step(now)
@@ -163,7 +162,7 @@ class ControllerNode:
         s.states_seen = [st.name for st in self.core.states_seen]
         try:
             self.bus.shutdown()
-        except Exception as exc:  # noqa: BLE001 - closing must not hide the summary
+        except Exception as exc:
             log.warning("closing the bus failed: %s", exc)
         log.info("summary: %s", s.text())
 

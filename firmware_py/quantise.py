@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def quantise(value, scale: float, offset: float = 0.0):  # noqa: ANN001, ANN201 - float or ndarray
+def quantise(value, scale: float, offset: float = 0.0):
     """Round ``value`` to the grid ``offset + n * scale`` the way an encode/decode round trip does."""
     if scale <= 0:
         return value

@@ -44,7 +44,15 @@ class RudderLimits:
             raise ValueError(f"resolution_deg must be a finite value >= 0 deg, got {self.resolution_deg}")
 
 
-def _clip(x: npt.NDArray[np.float64], low, high):  # noqa: ANN001, ANN202 - what np.clip computes, cheaper
+def grid_edge(limit: float, resolution: float) -> float:
+    """The largest value on the wire grid (``n * resolution``, as the decoder computes it) that is <= limit."""
+    n = math.floor(limit / resolution)
+    while n * resolution > limit:
+        n -= 1
+    return n * resolution
+
+
+def _clip(x: npt.NDArray[np.float64], low, high):
     return np.minimum(np.maximum(x, low), high)
 
 
@@ -69,7 +77,7 @@ def limit_rudder(
     if limits.resolution_deg > 0:
         cmd = np.asarray(quantise(cmd, limits.resolution_deg))
         if math.isfinite(limits.deflection_deg):
-            edge = math.floor(limits.deflection_deg / limits.resolution_deg) * limits.resolution_deg
+            edge = grid_edge(limits.deflection_deg, limits.resolution_deg)
             cmd = _clip(cmd, -edge, edge)
     if cmd is raw_deg:  # no limit is active: nothing changed, nothing saturated
         return raw_deg.copy(), np.zeros(raw_deg.shape, dtype=bool)

@@ -27,7 +27,10 @@ class YawMeasurement:
 
 @dataclass(frozen=True)
 class YawReference:
-    """The desired yaw and its analytic derivatives (``YAW_SETPOINT``): psi_d [deg], dpsi_d [deg/s], ddpsi_d [deg/s²]."""
+    """The desired yaw and its analytic derivatives (``YAW_SETPOINT``).
+
+    psi_d [deg], dpsi_d/dt [deg/s], d²psi_d/dt² [deg/s²].
+    """
 
     yaw_deg: FloatOrArray
     yaw_rate_deg_s: FloatOrArray

@@ -52,7 +52,8 @@ class BusReport:
             f"samples {self.samples} ({'lockstep' if self.lockstep else 'real time'}), horizon {self.horizon_s:.3f} s",
             f"RMSE {f(self.rmse)} deg, ITAE {f(self.itae)} deg*s^2, IAE {f(self.iae)} deg*s, "
             f"max|e| {f(self.max_abs_error)} deg, control TV {f(self.control_tv, 1)} deg",
-            "frames: " + ", ".join(f"{k} {v} ({self.rates_hz.get(k, 0):.0f} Hz)" for k, v in sorted(self.frames.items())),
+            "frames: " + ", ".join(f"{k} {v} ({self.rates_hz.get(k, 0):.0f} Hz)"
+                                   for k, v in sorted(self.frames.items())),
             "E2E/decode rejections: " + (", ".join(f"{k} {v}" for k, v in sorted(self.e2e_errors.items())) or "none"),
             "feedback->command latency: " + (", ".join(f"{k} {v:.0f} us" for k, v in self.latency_us.items()) or "-"),
             f"controller states: {' -> '.join(self.controller_states) or '-'}; CTRL_STATUS rejected frames "

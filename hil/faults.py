@@ -107,5 +107,6 @@ def parse(flags: list[str]) -> Faults:
                 raise ValueError(f"fault silence: need T0 >= 0 s and DUR > 0 s, got {value}")
             kw["silence_window_s"] = (t0, dur)
         else:
-            raise ValueError(f"unknown fault {name!r}: choose drop, delay, stuck, noise, kscale, qscale, pscale, silence")
+            raise ValueError(f"unknown fault {name!r}: choose drop, delay, stuck, noise, kscale, qscale, pscale, "
+                             "silence")
     return Faults(flags_given=tuple(flags), **kw)  # type: ignore[arg-type]

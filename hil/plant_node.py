@@ -73,7 +73,7 @@ class PlantNode:
         rate_hz: float = 1000.0,
         lockstep: bool = False,
         duration_s: float | None = None,
-        faults: Faults = Faults(),
+        faults: Faults | None = None,
         setpoint_every: int = 1,
         answer_timeout_s: float = 2.0,
         arm_timeout_s: float = 60.0,
@@ -86,7 +86,7 @@ class PlantNode:
         self.law = LAW_BY_NAME[law]
         self.lockstep = lockstep
         self.n_steps = round((duration_s if duration_s is not None else self.spec.horizon_s) / self.dt_s)
-        self.faults = faults
+        self.faults = faults = faults or Faults()
         delay = round(faults.delay_ms / 1000 / self.dt_s)
         params = replace(params, k_scale=params.k_scale * faults.k_scale, q_scale=params.q_scale * faults.q_scale,
                          p_scale=params.p_scale * faults.p_scale,
@@ -256,7 +256,7 @@ class PlantNode:
             self.send(self.ctrl_cmd(ModeReq.DISARM))
             try:
                 self.bus.shutdown()
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:
                 log.warning("closing the bus failed: %s", exc)
             log.info("plant summary: %s", self.summary)
         return self.summary

@@ -54,7 +54,8 @@ def sweep(
             if progress.isatty():
                 progress.write(f"\rsimulating {law:8s} [{'#' * int(30 * done):30s}] {100 * done:5.1f} %")
             elif frac in (0.0, 1.0):  # not a terminal: one line per law
-                progress.write(f"simulating {law}: {'start' if frac == 0 else 'done'} ({100 * done:.0f} % of the sweep)\n")
+                word = "start" if frac == 0 else "done"
+                progress.write(f"simulating {law}: {word} ({100 * done:.0f} % of the sweep)\n")
             progress.flush()
         records += simulate(law, references, params, controller, duration_s=duration_s, wire=wire, progress=show)
     if progress is not None and progress.isatty():

@@ -233,7 +233,7 @@ class FailingBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         raise can.CanOperationError("Failed to transmit: [Errno 105] No buffer space available")
 
-    def _recv_internal(self, timeout: float | None):  # noqa: ANN202
+    def _recv_internal(self, timeout: float | None):
         return None, False
 
 

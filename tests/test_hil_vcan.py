@@ -7,6 +7,7 @@ host, so real-time runs there use ``VM_RATE_HZ`` (measured: the guest sustains i
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -164,7 +165,7 @@ def test_killing_the_plant_failsafe_then_recovery(vcan_channel: str, candump: Pa
     time.sleep(0.5)
     frames = _decoded(candump)
     fb_times = [t for t, m in frames if isinstance(m, YawFeedback)]
-    gaps = [(a, b) for a, b in zip(fb_times, fb_times[1:], strict=False) if b - a > 1.0]
+    gaps = [(a, b) for a, b in itertools.pairwise(fb_times) if b - a > 1.0]
     assert len(gaps) == 1, "exactly one feedback outage (the kill)"
     last_fb, resumed = gaps[0]
     after = [(t, m) for t, m in frames if last_fb < t < resumed]

@@ -95,8 +95,9 @@ def test_properties(raw: list[float], prev: list[float], defl: float, rate: floa
     expected = np.clip(expected, -defl, defl)
     if res > 0:
         expected = quantise(expected, res)
-        edge = math.floor(defl / res) * res
-        expected = np.clip(expected, -edge, edge)
+        n = math.floor(defl / res)
+        n -= n * res > defl  # the largest grid value not above the limit
+        expected = np.clip(expected, -n * res, n * res)
     np.testing.assert_array_equal(sent, expected)
     changed = np.abs(expected - np.where(np.isfinite(raw_a), raw_a, 0.0)) > 0.5 * res + 1e-12
     np.testing.assert_array_equal(sat, changed | ~np.isfinite(raw_a))
@@ -107,3 +108,11 @@ def test_properties(raw: list[float], prev: list[float], defl: float, rate: floa
 def test_invalid_limits(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=field):
         RudderLimits(**{field: value})
+
+
+def test_grid_edge_never_exceeds_the_limit() -> None:
+    from firmware_py.safety import grid_edge
+
+    assert grid_edge(40.95, 0.01) == 4095 * 0.01  # the RUDDER_CMD range is on the grid
+    assert grid_edge(1.9, 0.01) == 189 * 0.01  # 190 * 0.01 = 1.9000000000000001 > 1.9
+    assert grid_edge(1.905, 0.01) == 190 * 0.01
