@@ -24,8 +24,6 @@ import collections
 import math
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from firmware_py import contract
 from firmware_py.codec import Accepted, Rejected, RejectReason
 from firmware_py.config import ControllerSettings
@@ -54,6 +52,10 @@ LAW_BY_NAME = {"tde-ismc": Law.TDE_ISMC, "smc": Law.SMC}
 NAME_BY_LAW = {v: k for k, v in LAW_BY_NAME.items()}
 PROFILE_REFERENCE = {Profile.TRAP_A: "a", Profile.TRAP_B: "b", Profile.SINE_C: "c", Profile.SINE_D: "d"}
 NEUTRAL = (0.0, 0.0, 0.0, 0.0)
+_FEEDBACK_TIMEOUT, _E2E_ERROR, _BUS_ERROR = (int(f) for f in (CtrlFault.FEEDBACK_TIMEOUT, CtrlFault.E2E_ERROR,
+                                                               CtrlFault.BUS_ERROR))
+_FAILSAFE_FAULTS = _FEEDBACK_TIMEOUT | _E2E_ERROR | _BUS_ERROR
+_SATURATED = int(CtrlFault.SATURATED)
 
 
 def _sat(signal: str, x: float) -> float:
@@ -112,8 +114,9 @@ class ControllerCore:
         self.lost_frames = 0
         self.bus_error_count = 0
         self.overruns = 0
-        self.faults = CtrlFault(0)
-        self._latched = CtrlFault(0)  # faults seen since the last CTRL_STATUS
+        self.faults = 0  # active CtrlFault bits
+        self._latched = 0  # CtrlFault bits seen since the last CTRL_STATUS
+        self._timeout_s = settings.feedback_timeout_ms / 1000
         self.max_lateness_us = 0.0
         self.yaw_error_deg = 0.0
         self.ticks = 0
@@ -161,20 +164,21 @@ class ControllerCore:
 
     def on_overrun(self, missed_ticks: int) -> None:
         self.overruns += missed_ticks
-        self._latched |= CtrlFault.OVERRUN
+        self._latched |= int(CtrlFault.OVERRUN)
 
     def on_lateness(self, lateness_s: float) -> None:
         self.max_lateness_us = max(self.max_lateness_us, lateness_s * 1e6)
 
     # -- the tick ---------------------------------------------------------------------------------------
-    def _active_faults(self, now_s: float) -> CtrlFault:
-        f = CtrlFault(0)
-        if now_s - self.feedback_s > self.settings.feedback_timeout_ms / 1000:
-            f |= CtrlFault.FEEDBACK_TIMEOUT
+    def _active_faults(self, now_s: float) -> int:
+        """Active fault bits (a plain int on the hot path; ``CtrlFault`` values)."""
+        f = 0
+        if now_s - self.feedback_s > self._timeout_s:
+            f |= _FEEDBACK_TIMEOUT
         if self.e2e.burst(now_s):
-            f |= CtrlFault.E2E_ERROR
+            f |= _E2E_ERROR
         if self.bus_errors.burst(now_s):
-            f |= CtrlFault.BUS_ERROR
+            f |= _BUS_ERROR
         return f
 
     def _enter(self, state: CtrlState, now_s: float) -> None:
@@ -188,7 +192,7 @@ class ControllerCore:
             self.states_seen.append(state)
 
     def _transition(self, now_s: float) -> None:
-        faults = self.faults & (CtrlFault.FEEDBACK_TIMEOUT | CtrlFault.E2E_ERROR | CtrlFault.BUS_ERROR)
+        faults = self.faults & _FAILSAFE_FAULTS
         s = self.state
         if s == CtrlState.BOOT:
             self._enter(CtrlState.DISARMED, now_s)
@@ -231,23 +235,23 @@ class ControllerCore:
             fb = self.feedback
             ref = self._reference(now_s)
             command = self.law.step(YawMeasurement(fb.yaw_deg, fb.yaw_rate_deg_s), ref)
-            rudder = tuple(float(x) for x in command.rudder_deg)  # type: ignore[assignment]
+            rudder = tuple(command.rudder_deg.tolist())  # type: ignore[assignment]
             self.yaw_error_deg = float(ref.yaw_deg) - fb.yaw_deg
-            if bool(np.any(command.saturated)):
-                self._latched |= CtrlFault.SATURATED
+            if command.saturated.any():
+                self._latched |= _SATURATED
         self._latched |= self.faults
         sent: list[Message] = [RudderCmd(rudder)]  # type: ignore[arg-type]
         self.ticks += 1
         if self.ticks % self._status_every == 0:
             sent.append(self.status())
-            self._latched = CtrlFault(0)
+            self._latched = 0
             self.max_lateness_us = 0.0
         return TickReport(self.state, command, sent)
 
     def status(self) -> CtrlStatus:
         return CtrlStatus(
             state=self.state,
-            faults=self._latched | self.faults,
+            faults=CtrlFault(self._latched | self.faults),
             law=self.law_id,
             overruns=int(_sat("OVERRUNS", self.overruns)),
             max_lateness_us=int(_sat("MAX_LATENESS_US", self.max_lateness_us)),

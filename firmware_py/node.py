@@ -24,7 +24,7 @@ import numpy as np
 from firmware_py.codec import Decoder, Encoder
 from firmware_py.config import ControllerSettings
 from firmware_py.controller import ControllerCore, TickReport
-from firmware_py.messages import Message
+from firmware_py.messages import CtrlFault, Message
 from firmware_py.scheduler import DeadlineScheduler
 
 log = logging.getLogger("duav.controller")
@@ -105,7 +105,7 @@ class ControllerNode:
         self.summary.cpu_us.append((time.thread_time() - cpu0) * 1e6)
         self.summary.ticks += 1
         if report.state != previous:
-            log.info("state %s -> %s (faults %s)", previous.name, report.state.name, repr(self.core.faults))
+            log.info("state %s -> %s (faults %r)", previous.name, report.state.name, CtrlFault(self.core.faults))
         return report
 
     # -- the loops --------------------------------------------------------------------------------------
