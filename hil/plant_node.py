@@ -205,25 +205,29 @@ class PlantNode:
             n += 1
         self.last_command_s = -math.inf
 
+    def sample(self, k: int, *, wait_answer: bool) -> None:
+        """Sample k: drain, periodic frames, setpoint, feedback (in lockstep: wait for its answer), advance."""
+        t = k * self.dt_s
+        self.drain(t)  # in lockstep, stale frames (neutral commands queued while this node started) are not answers
+        self.periodic(k)
+        if k % self.setpoint_every == 0:
+            self.send(self.setpoint(t))
+        fb = self.feedback(t)
+        if fb is not None:
+            self.send(fb)
+            self.summary.feedback_sent += 1
+            if wait_answer:
+                self.wait_answer(t)
+        self.plant.step(self.servo_command(t))
+        self.summary.steps += 1
+
     def run_lockstep(self) -> None:
         self.arm()
         self.send(self.ctrl_cmd(ModeReq.TRACK))
         for k in range(self.n_steps):
             if self.stopping:
                 break
-            t = k * self.dt_s
-            if k:
-                self.periodic(k)
-            self.drain(t)  # stale frames (e.g. neutral commands queued while this node started) are not answers
-            if k % self.setpoint_every == 0:
-                self.send(self.setpoint(t))
-            fb = self.feedback(t)
-            if fb is not None:
-                self.send(fb)
-                self.summary.feedback_sent += 1
-                self.wait_answer(t)
-            self.plant.step(self.servo_command(t))
-            self.summary.steps += 1
+            self.sample(k, wait_answer=True)
 
     def run_realtime(self) -> None:
         sched = DeadlineScheduler(self.dt_s, clock=self.clock, sleep=self.sleep)
@@ -233,17 +237,7 @@ class PlantNode:
             for _ in range(d.missed):  # the vehicle does not wait: elapsed samples are simulated
                 self.plant.step(self.servo_command(k * self.dt_s))
                 k += 1
-            t = k * self.dt_s
-            self.drain(t)
-            self.periodic(k)
-            if k % self.setpoint_every == 0:
-                self.send(self.setpoint(t))
-            fb = self.feedback(t)
-            if fb is not None:
-                self.send(fb)
-                self.summary.feedback_sent += 1
-            self.plant.step(self.servo_command(t))
-            self.summary.steps += 1
+            self.sample(k, wait_answer=False)
             k += 1
 
     def run(self) -> PlantSummary:
