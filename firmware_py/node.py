@@ -28,6 +28,7 @@ from firmware_py.messages import CtrlFault, Message
 from firmware_py.scheduler import DeadlineScheduler
 
 log = logging.getLogger("duav.controller")
+CAN_ERR_BUSOFF = 0x040  # error class bit of a SocketCAN error frame (linux/can/error.h)
 
 
 @dataclass
@@ -82,7 +83,8 @@ class ControllerNode:
     def receive(self, frame: can.Message, now_s: float):
         if frame.is_error_frame:
             self.core.on_bus_error(now_s)
-            log.warning("error frame on the bus: %s", frame)
+            busoff = frame.arbitration_id & CAN_ERR_BUSOFF
+            log.warning("%s on the bus: %s", "bus-off" if busoff else "error frame", frame)
         return self.core.on_frame(self.decoder.decode_can(frame), now_s)
 
     def drain(self, now_s: float) -> None:

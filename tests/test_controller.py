@@ -338,3 +338,14 @@ def test_hil_controller_limits_match_the_plant_profiles() -> None:
     for name, params in PROFILES.items():
         assert CONTROLLER_LIMITS[name] == (min(params.rudder_limit_deg, config.RUDDER_RANGE_DEG),
                                            params.rudder_rate_limit_deg_s)
+
+
+def test_error_frames_are_bus_errors_and_never_escape(rig: Rig) -> None:
+    track(rig)
+    for _ in range(rig.settings.bus_error_burst):
+        rig.plant.send(can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8)))  # bus-off class
+    rig.feedback()
+    frames = rig.tick()
+    assert rig.node.core.bus_error_count == rig.settings.bus_error_burst
+    assert rig.node.core.state == CtrlState.FAILSAFE and rig.node.core.faults & CtrlFault.BUS_ERROR
+    assert rig.rudders(frames) == [(0.0,) * 4]

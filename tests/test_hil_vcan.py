@@ -109,14 +109,15 @@ def _controller_plant(rate_hz: float, reference: str, duration_s: float, log: Pa
                       "--reference", reference, "--duration", str(duration_s))
 
 
-def _wait_for_status(timeout_s: float = 300) -> None:
+def _wait_for_frame(frame_id: int, what: str, timeout_s: float = 300) -> None:
+    """Block until a frame with ``frame_id`` crosses vcan0 (a node is up: imports take tens of s in the VM)."""
     with can.Bus(interface="socketcan", channel="vcan0") as bus:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
             m = bus.recv(timeout=0.5)
-            if m is not None and m.arbitration_id == 0x300:
+            if m is not None and m.arbitration_id == frame_id:
                 return
-    raise AssertionError("the controller never sent CTRL_STATUS")
+    raise AssertionError(f"{what} sent no frame 0x{frame_id:03X} within {timeout_s:g} s")
 
 
 def _decoded(path: Path) -> list[tuple[float, object]]:
@@ -146,14 +147,16 @@ def test_killing_the_plant_failsafe_then_recovery(vcan_channel: str, candump: Pa
     ctrl_log = candump.with_suffix(".controller.txt")
     ctrl, plant_argv = _controller_plant(RATE_HZ, "c", 60.0, ctrl_log, ("--feedback-timeout-ms", str(timeout_ms)))
     try:
-        _wait_for_status()
+        _wait_for_frame(0x300, "the controller")
         plant = subprocess.Popen(plant_argv, cwd=ROOT, stderr=subprocess.DEVNULL)
-        time.sleep(8.0 if IN_VM else 3.0)
+        _wait_for_frame(0x100, "the plant")
+        time.sleep(3.0)
         plant.kill()  # SIGKILL: no goodbye frames
         plant.wait()
         time.sleep(1.5)
         plant2 = subprocess.Popen(plant_argv, cwd=ROOT, stderr=subprocess.DEVNULL)
-        time.sleep(8.0 if IN_VM else 3.0)
+        _wait_for_frame(0x100, "the restarted plant")
+        time.sleep(3.0)
         plant2.send_signal(signal.SIGTERM)
         assert plant2.wait(timeout=60) == 0
     finally:
@@ -219,9 +222,12 @@ def test_garbage_on_the_bus_is_rejected_and_tracking_continues(vcan_channel: str
     print(f"\ngarbage: rejections seen in the recording {rejected}; CTRL_STATUS REJECTED_FRAMES "
           f"{got['controller_rejected_frames']}")
     assert rejected.get("UNKNOWN_ID", 0) > 0
-    assert rejected.get("CRC_MISMATCH", 0) > 0 and rejected.get("STALE_COUNTER", 0) > 0
+    # a replayed feedback frame is STALE_COUNTER if it arrives before the next genuine one, else COUNTER_JUMP
+    replays = rejected.get("STALE_COUNTER", 0) + rejected.get("COUNTER_JUMP", 0)
+    assert rejected.get("CRC_MISMATCH", 0) > 0 and replays > 0
     assert got["controller_rejected_frames"] > 0
     summary = next(line for line in got["stderr"].splitlines() if "duav.controller INFO summary" in line)
-    for reason in ("UNKNOWN_ID", "CRC_MISMATCH", "STALE_COUNTER"):
+    for reason in ("UNKNOWN_ID", "CRC_MISMATCH"):
         assert reason in summary, summary  # counted by reason in the controller too
+    assert "STALE_COUNTER" in summary or "COUNTER_JUMP" in summary, summary
     assert got["rmse"] == pytest.approx(want["rmse"], rel=1e-6), "garbage must not change what the law computes"
