@@ -153,7 +153,12 @@ def build(file: Path | None = None, **overrides: Any) -> ControllerSettings:
     values: dict[str, Any] = load_toml(file) if file else {}
     values.update({k: v for k, v in overrides.items() if v is not None})
     checked = {k: _check(k, v) for k, v in values.items()}
-    return replace(ControllerSettings(), **checked)
+    settings = replace(ControllerSettings(), **checked)
+    if settings.feedback_timeout_ms < 1000.0 / settings.rate_hz:
+        raise ConfigError(f"[controller] feedback_timeout_ms = {settings.feedback_timeout_ms:g} is shorter than one "
+                          f"period at rate_hz = {settings.rate_hz:g} ({1000 / settings.rate_hz:g} ms): every tick "
+                          "would time out; allowed range is [one period, 60000]")
+    return settings
 
 
 def as_dict(settings: ControllerSettings) -> dict[str, Any]:

@@ -28,6 +28,11 @@ from hil.busmetrics import BusReport, score_log
 LOCKSTEP_FEEDBACK_TIMEOUT_MS = 5000.0  # in lockstep simulated time stands still while the plant computes
 
 
+def realtime_feedback_timeout_ms(rate_hz: float) -> float:
+    """The controller's default 20 ms feedback timeout, but never below 5 periods (slow rates, the VM)."""
+    return max(20.0, 5000.0 / rate_hz)
+
+
 @dataclass
 class HilRun:
     interface: str = "virtual"
@@ -53,7 +58,7 @@ def controller_settings(run: HilRun) -> config.ControllerSettings:
     deflection, rate = CONTROLLER_LIMITS[run.plant]
     return config.build(
         law=run.law, rate_hz=run.rate_hz, timing="feedback" if run.lockstep else "timer",
-        feedback_timeout_ms=LOCKSTEP_FEEDBACK_TIMEOUT_MS if run.lockstep else None,
+        feedback_timeout_ms=LOCKSTEP_FEEDBACK_TIMEOUT_MS if run.lockstep else realtime_feedback_timeout_ms(run.rate_hz),
         rudder_deg=deflection, rudder_rate_deg_s=rate,
     )
 

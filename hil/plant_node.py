@@ -46,7 +46,7 @@ from hil.faults import Faults
 from hil.plant import PlantParams, YawPlant
 
 log = logging.getLogger("duav.plant")
-SERVO_WATCHDOG_S = 0.050
+SERVO_WATCHDOG_S = 0.050  # no valid RUDDER_CMD for this long (and at least 5 samples): neutral
 CTRL_CMD_PERIOD_S = 0.100
 PLANT_STATUS_PERIOD_S = 0.020
 VALID = FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID
@@ -174,7 +174,8 @@ class PlantNode:
         return CtrlCmd(mode, self.law, Profile.SETPOINT)
 
     def servo_command(self, sim_s: float) -> np.ndarray:
-        if sim_s - self.last_command_s > SERVO_WATCHDOG_S:
+        """The rudders the servos hold: the newest valid command, neutral after the watchdog expires."""
+        if sim_s - self.last_command_s > max(SERVO_WATCHDOG_S, 5 * self.dt_s):
             self.summary.watchdog_neutral_steps += 1
             return np.zeros(4)
         return self.command

@@ -349,3 +349,9 @@ def test_error_frames_are_bus_errors_and_never_escape(rig: Rig) -> None:
     assert rig.node.core.bus_error_count == rig.settings.bus_error_burst
     assert rig.node.core.state == CtrlState.FAILSAFE and rig.node.core.faults & CtrlFault.BUS_ERROR
     assert rig.rudders(frames) == [(0.0,) * 4]
+
+
+def test_config_refuses_a_timeout_shorter_than_a_period() -> None:
+    with pytest.raises(config.ConfigError, match=r"feedback_timeout_ms = 20 is shorter than one period"):
+        config.build(rate_hz=25.0, feedback_timeout_ms=20.0)
+    assert config.build(rate_hz=25.0, feedback_timeout_ms=200.0).feedback_timeout_ms == 200.0

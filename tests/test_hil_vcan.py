@@ -22,13 +22,14 @@ import pytest
 from firmware_py.codec import Accepted, Decoder
 from firmware_py.messages import CtrlState, CtrlStatus, RudderCmd, YawFeedback
 from hil.busmetrics import score_log
+from hil.orchestrate import realtime_feedback_timeout_ms
 from hil.plant import profile
 from hil.sim import ControllerConfig, simulate
 
 pytestmark = pytest.mark.vcan
 ROOT = Path(__file__).resolve().parent.parent
 IN_VM = os.environ.get("DUAV_IN_VM") == "1"
-VM_RATE_HZ = 100.0  # real-time rate in the TCG guest (see README: rates the guest sustains)
+VM_RATE_HZ = 50.0  # real-time rate in the TCG guest: the highest it sustains (README: measured rates)
 RATE_HZ = VM_RATE_HZ if IN_VM else 1000.0
 LOCKSTEP_S = 1.0
 ARTIFACTS = ROOT / "out" / "vcan-tests"  # shared with the host (tmp_path lives in the guest's tmpfs)
@@ -143,7 +144,7 @@ def test_realtime_run_tracks_within_bound(vcan_channel: str) -> None:
 
 
 def test_killing_the_plant_failsafe_then_recovery(vcan_channel: str, candump: Path) -> None:
-    timeout_ms = 100.0 if IN_VM else 20.0
+    timeout_ms = realtime_feedback_timeout_ms(RATE_HZ)
     ctrl_log = candump.with_suffix(".controller.txt")
     ctrl, plant_argv = _controller_plant(RATE_HZ, "c", 60.0, ctrl_log, ("--feedback-timeout-ms", str(timeout_ms)))
     try:
