@@ -120,16 +120,12 @@ def score(frames: Iterable[can.Message], rate_hz: float = 1000.0) -> BusReport:
         rep.rates_hz[name] = (counts[name] - 1) / span if span > 0 else 0.0
     rep.duration_s = (t_end - t_begin) if t_begin is not None and t_end is not None else 0.0
     rep.samples = len(errors)
-    rep.series = {"t_s": [t - times[0] for t in times] if times else [], "yaw_ref_deg": refs, "yaw_deg": yaws,
-                  "rudder_deg": rudders}
+    t_s = list(np.arange(len(times)) * (1.0 / rate_hz)) if rep.lockstep else [t - times[0] for t in times]
+    rep.series = {"t_s": t_s, "yaw_ref_deg": refs, "yaw_deg": yaws, "rudder_deg": rudders}
     if errors:
         e = np.asarray(errors)
         dt = 1.0 / rate_hz
-        if rep.lockstep:
-            itae = float(metrics_mod.itae(e, dt))
-        else:
-            t = np.asarray(times) - times[0]
-            itae = float(np.sum(t * np.abs(e)) * dt)
+        itae = float(np.sum(np.asarray(t_s) * np.abs(e)) * dt)  # eq. (13); simulated time in lockstep
         rep.rmse = float(metrics_mod.rmse(e))
         rep.itae = itae
         rep.iae = float(metrics_mod.iae(e, dt))
