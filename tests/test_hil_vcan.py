@@ -188,9 +188,10 @@ def test_killing_the_plant_failsafe_then_recovery(vcan_channel: str, candump: Pa
 
 
 INJECTOR = """
-import random, sys, time
+import random, signal, sys, time
 import can
 random.seed(7)
+signal.signal(signal.SIGINT, lambda *_: sys.exit(0))
 bus = can.Bus(interface="socketcan", channel="vcan0")
 end = time.monotonic() + float(sys.argv[1])
 n_crc = n_stale = 0
