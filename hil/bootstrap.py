@@ -18,6 +18,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 VCAN_TESTS = ["tests/test_vcan_smoke.py", "tests/test_hil_vcan.py"]
+# pytest's closing line, with (-v) or without (-q) its ===== frame: "241 passed, 11 deselected in 22.05s"
+CLOSING_LINE = re.compile(r"^(=+ )?(\d+ \w+|no tests ran)(, \d+ \w+)*( in [\d.]+s.*)$")
 
 
 def say(text: str) -> None:
@@ -38,7 +40,7 @@ def run_pytest(argv: list[str]) -> tuple[int, dict[str, int]]:
     for line in proc.stdout:
         sys.stdout.write(line)
         sys.stdout.flush()
-        if re.match(r"^=+ .*(passed|failed|error|skipped|no tests ran).* in [\d.]+s", line.strip()):
+        if CLOSING_LINE.match(line.strip()):
             counts = {k: int(n) for n, k in re.findall(r"(\d+) (passed|failed|errors?|skipped|xfailed|xpassed)", line)}
     return proc.wait(), counts
 
