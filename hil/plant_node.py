@@ -209,6 +209,8 @@ class PlantNode:
     def sample(self, k: int, *, wait_answer: bool) -> None:
         """Sample k: drain, periodic frames, setpoint, feedback (in lockstep: wait for its answer), advance."""
         t = k * self.dt_s
+        if k % max(1, self.n_steps // 10) == 0:  # progress of a long run
+            log.info("step %d of %d (%.0f %%), simulated time %.2f s", k, self.n_steps, 100 * k / self.n_steps, t)
         self.drain(t)  # in lockstep, stale frames (neutral commands queued while this node started) are not answers
         self.periodic(k)
         if k % self.setpoint_every == 0:
