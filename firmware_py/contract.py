@@ -70,6 +70,7 @@ def counter_signal(message_name: str) -> str:
     return f"{message_name}_COUNTER"
 
 
+@functools.cache  # the DBC is read once per process; the codec asks on every frame
 def _e2e_attribute(message_name: str) -> str:
     attrs = message(message_name).dbc.attributes  # type: ignore[union-attr]
     return str(attrs[E2E_ATTRIBUTE].value) if E2E_ATTRIBUTE in attrs else ""
@@ -88,6 +89,7 @@ def parse_data_ids(text: str) -> bytes:
     return bytes(values)
 
 
+@functools.cache
 def e2e_data_ids(message_name: str) -> bytes:
     """The 16-entry E2E Profile 2 DataID list of a protected message (``ValueError`` if none)."""
     text = _e2e_attribute(message_name)

@@ -160,7 +160,7 @@ class PlantNode:
         if (y, r) != (yaw, rate) or not (math.isfinite(yaw) and math.isfinite(rate)):
             status = FeedbackStatus(0)  # out of the sensor's range: report it as invalid
             y, r = (0.0, 0.0) if not (math.isfinite(y) and math.isfinite(r)) else (y, r)
-        return YawFeedback(contract.quantise(y, 1e-4), contract.quantise(r, 1e-4), status)
+        return YawFeedback(y, r, status)  # the codec puts them on the DBC grid
 
     def setpoint(self, t_s: float) -> YawSetpoint:
         ref = evaluate(self.spec, t_s)

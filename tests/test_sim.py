@@ -137,3 +137,19 @@ def test_bad_cli_input_subprocess() -> None:
 def test_controller_config_defaults() -> None:
     c = ControllerConfig()
     assert c.tde_filter_s == 1.0 and c.limits.deflection_deg == float("inf")
+
+
+def test_wire_resolutions_are_the_dbc_scales() -> None:
+    """``duav sim --wire`` quantises exactly as the codec: its resolutions must be the DBC's."""
+    from firmware_py import contract
+    from hil.plant import WIRE_YAW_RATE_RESOLUTION_DEG_S, WIRE_YAW_RESOLUTION_DEG
+    from hil.sim import WIRE
+
+    res = contract.signal_resolution
+    assert res("YAW_FEEDBACK", "YAW") == WIRE_YAW_RESOLUTION_DEG
+    assert res("YAW_FEEDBACK", "YAW_RATE") == WIRE_YAW_RATE_RESOLUTION_DEG_S
+    assert WIRE.yaw_ref_deg == res("YAW_SETPOINT", "YAW_REF")
+    assert WIRE.yaw_rate_ref_deg_s == res("YAW_SETPOINT", "YAW_RATE_REF")
+    assert WIRE.yaw_acc_ref_deg_s2 == res("YAW_SETPOINT", "YAW_ACC_REF")
+    assert WIRE.rudder_deg == res("RUDDER_CMD", "RUDDER_1")
+    assert WIRE.rudder_range_deg == contract.signal_limits("RUDDER_CMD", "RUDDER_1")[1]
