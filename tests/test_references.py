@@ -88,3 +88,12 @@ def test_invalid_specs() -> None:
         ReferenceSpec("x", "square", 1, 1, 0.1, 1, "")
     with pytest.raises(ValueError, match="ramp_s"):
         ReferenceSpec("x", "trapezium", 1, 1, 0.6, 1, "")
+
+
+def test_readme_shows_the_reference_table_of_the_code() -> None:
+    from pathlib import Path
+
+    from hil.report import references_table
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    assert references_table() in readme  # one table, not typed twice out of step
