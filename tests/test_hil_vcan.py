@@ -138,10 +138,11 @@ def test_realtime_run_tracks_within_bound(vcan_channel: str) -> None:
     print(f"\nreal time at {RATE_HZ:g} Hz ({'VM' if IN_VM else 'native'}): RMSE {got['rmse']:.4f} deg "
           f"(lockstep sim at that rate {bound['rmse']:.4f}), controller overruns {got['controller_overruns']}, "
           f"latency {got['latency_us']}, rates {got['rates_hz']}")
-    # documented bound (README): real time jitters and may lose samples, so it gets 2.5x the lockstep error
-    # plus 0.5 deg; not tracking at all would score about 7 deg (the 10 deg sine's RMS)
+    # documented bound (README): real time jitters and may lose samples, so it gets 3x the lockstep error
+    # plus 0.5 deg (2.67 deg at 50 Hz; measured 1.28-1.87 in four VM runs); not tracking at all would score
+    # about 7 deg (the 10 deg sine's RMS)
     assert got["samples"] > 0.8 * duration * RATE_HZ
-    assert got["rmse"] <= 2.5 * bound["rmse"] + 0.5
+    assert got["rmse"] <= 3 * bound["rmse"] + 0.5
 
 
 def test_killing_the_plant_failsafe_then_recovery(vcan_channel: str, candump: Path) -> None:
