@@ -171,7 +171,3 @@ def references_table() -> str:
                      f"{s.horizon_s:g} | {s.description} |")
     return "\n".join(lines)
 
-
-def write(stream: TextIO, text: str) -> None:
-    stream.write(text + ("\n" if not text.endswith("\n") else ""))
-
