@@ -20,6 +20,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 VCAN_TESTS = ["tests/vcan"]
+# pytest plugins the vcan tests never use; in the TCG guest each one costs seconds of imports (hypothesis's, and
+# pytest-benchmark's where it is installed)
+GUEST_PLUGINS_OFF = ["-p", "no:hypothesispytest", "-p", "no:benchmark"]
 # pytest's closing line, with (-v) or without (-q) its ===== frame: "241 passed, 11 deselected in 22.05s"
 CLOSING_LINE = re.compile(r"^(=+ )?(\d+ \w+|no tests ran)(, \d+ \w+)*( in [\d.]+s.*)$")
 
@@ -73,7 +76,8 @@ def test(args: argparse.Namespace) -> int:
     runner = [sys.executable, "-m", "hil.vcan_runner", "--timeout", str(args.vcan_timeout), "--"]
     t0 = time.monotonic()
     vcan_code, vcan = run_pytest([*runner, sys.executable, "-m", "pytest", "-m", "vcan", "-q", "-s",
-                                  "-p", "no:cacheprovider", *VCAN_TESTS], phases)
+                                  "-p", "no:cacheprovider", *GUEST_PLUGINS_OFF, "--durations", "5", *VCAN_TESTS],
+                                 phases)
     phases["vcan_phase_s"] = time.monotonic() - t0
     for k, v in vcan.items():
         totals[k] = totals.get(k, 0) + v

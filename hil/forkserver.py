@@ -100,7 +100,7 @@ ENV_VAR = "DUAV_FORKSERVER"
 TIMEOUT_ENV = "DUAV_FORKSERVER_TIMEOUT"
 DEFAULT_TIMEOUT_S = 900.0
 #: Third-party modules preloaded by default (what the nodes, the tests and ``duav hil`` import).
-DEFAULT_PRELOAD = ("numpy", "scipy.linalg", "scipy.signal", "can", "can.interfaces.socketcan", "cantools", "e2e")
+DEFAULT_PRELOAD = ("numpy", "scipy.linalg", "can", "can.interfaces.socketcan", "cantools", "e2e")
 #: Project packages (and top-level modules) whose modules, found on disk at any depth, are preloaded too.
 PROJECT_PACKAGES = ("duav", "firmware_py", "hil")
 #: A preload for a server of the controller alone: what ``python -m firmware_py`` imports, no harness, no scipy.

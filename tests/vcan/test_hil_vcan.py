@@ -92,11 +92,8 @@ def candump(vcan_channel: str, artifacts: Path, request: pytest.FixtureRequest):
 def test_lockstep_equals_sim(vcan_channel: str, reference: str, law: str, candump: Path) -> None:
     got = hil_json("--lockstep", "--reference", reference, "--law", law, "--duration", str(LOCKSTEP_S))
     want = sim_metrics(reference, law, LOCKSTEP_S, wire=True)
-    plain = sim_metrics(reference, law, LOCKSTEP_S, wire=False)
     print(f"\n{reference}/{law}: HIL rmse {got['rmse']:.9f} itae {got['itae']:.9f}; sim --wire rmse "
-          f"{want['rmse']:.9f} itae {want['itae']:.9f}; quantisation moves the unquantised rmse "
-          f"{plain['rmse']:.6f} by {100 * (want['rmse'] / plain['rmse'] - 1):+.4f} % and itae by "
-          f"{100 * (want['itae'] / plain['itae'] - 1):+.4f} %")
+          f"{want['rmse']:.9f} itae {want['itae']:.9f}")
     assert got["samples"] == want["samples"]
     assert got["rmse"] == pytest.approx(want["rmse"], rel=1e-6)
     assert got["itae"] == pytest.approx(want["itae"], rel=1e-6)
