@@ -43,6 +43,9 @@ from pathlib import Path
 from typing import IO
 
 CHANNEL = "vcan0"
+#: A second link beside vcan0, so that the vcan tests can run two lockstep pairs at once, each on its own link
+#: (the TCG guest has two vCPUs, and a lockstep pair, waiting on its frames, keeps about one of them busy).
+SECOND_CHANNEL = "vcan1"
 RUNNER_FAILURE = 125
 #: Debian packages the VM path needs (qemu, a distribution kernel with modules, busybox for
 #: the initramfs, can-utils for cansend/candump inside the guest).
@@ -317,7 +320,7 @@ def _command_text(cmd: Sequence[str] | str) -> str:
 def build_guest_script(
     cmd: Sequence[str] | str, *, cwd: Path, env: Mapping[str, str], rc_file: Path
 ) -> str:
-    """Return the /bin/sh script run in the guest: set up vcan0, cd, export env, run, record rc.
+    """Return the /bin/sh script run in the guest: set up vcan0 and vcan1, cd, export env, run, record rc.
 
     The command runs in a subshell with stdin from /dev/null, so ``exit N`` in a string command
     still reaches the rc bookkeeping.  Its exit code is written to ``rc_file`` and used as the
@@ -327,10 +330,9 @@ def build_guest_script(
     if bad:
         raise RunnerError(f"invalid environment variable names: {bad}")
     rc = shlex.quote(str(rc_file))
-    setup = (
-        f"modprobe vcan && ip link add dev {CHANNEL} type vcan && ip link set up {CHANNEL}"
-        f" && ip link set {CHANNEL} txqueuelen {TXQUEUELEN}"
-    )
+    setup = "modprobe vcan" + "".join(
+        f" && ip link add dev {ch} type vcan && ip link set up {ch} && ip link set {ch} txqueuelen {TXQUEUELEN}"
+        for ch in (CHANNEL, SECOND_CHANNEL))
     lines = [
         f"echo {shlex.quote(GUEST_UP_MARKER)} >&2",
         f"if ! {{ {setup}; }}; then",
@@ -556,6 +558,7 @@ def run_with_vcan(
     cwd = Path(cwd).resolve()
     try:
         if not force_vm and ensure_vcan_native():
+            ensure_vcan_native(SECOND_CHANNEL)  # best effort: without it the tests run one pair at a time
             return _run_native(cmd, cwd, timeout_s, env or {})
         if not force_vm:
             _log(f"no native vcan0 ({probe_native_vcan().reason}); using a virtme-ng VM")

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from hil import forkserver
+from hil.vcan_runner import SECOND_CHANNEL
 
 # --------------------------------------------------------------------------- fork servers (issue 9)
 _FORKSERVERS = pytest.StashKey[list[forkserver.ServerHandle]]()
@@ -77,3 +78,14 @@ def vcan_channel() -> str:
     if err is not None:
         pytest.fail(f"no working {VCAN_CHANNEL} in this kernel ({err}); {VCAN_HOWTO}", pytrace=False)
     return VCAN_CHANNEL
+
+
+@pytest.fixture(scope="session")
+def vcan_channels(vcan_channel: str) -> list[str]:
+    """The vcan links the session may use at once: vcan0 (required), and vcan1 where it binds too.
+
+    Runs that need the bus to themselves but not the clock (lockstep) go two at a time, one per link: the TCG guest
+    has two vCPUs, and a lockstep pair keeps about one of them busy.
+    """
+    return [vcan_channel, *([] if _vcan_bind_error(SECOND_CHANNEL) else [SECOND_CHANNEL])]
+

@@ -97,11 +97,12 @@ def test_guest_script_vcan_setup_failure_is_runner_failure(tmp_path: Path) -> No
 
 
 def test_guest_script_sets_up_vcan0_first() -> None:
-    """The script loads vcan, creates and raises vcan0 with txqueuelen 1000 before the command."""
+    """The script loads vcan, creates and raises vcan0 and vcan1 with txqueuelen 1000 before the command."""
     text = vr.build_guest_script(["true"], cwd=Path("/w"), env={}, rc_file=Path("/tmp/r"))
-    for part in ("modprobe vcan", "ip link add dev vcan0 type vcan", "ip link set up vcan0",
-                 "ip link set vcan0 txqueuelen 1000"):
-        assert part in text
+    for ch in ("vcan0", "vcan1"):
+        for part in ("modprobe vcan", f"ip link add dev {ch} type vcan", f"ip link set up {ch}",
+                     f"ip link set {ch} txqueuelen 1000"):
+            assert part in text
     assert text.index("txqueuelen") < text.index("cd /w")
 
 
@@ -229,7 +230,7 @@ def test_runner_failure_is_125(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) 
 
 def test_native_path_exit_code_and_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     """Natively the command's code is returned and DUAV_VCAN_WHERE=native is exported."""
-    monkeypatch.setattr(vr, "ensure_vcan_native", lambda: True)
+    monkeypatch.setattr(vr, "ensure_vcan_native", lambda channel=vr.CHANNEL: True)
     out = tmp_path / "where"
     rc = vr.run_with_vcan(f'printf %s "$DUAV_VCAN_WHERE $X" > {shlex.quote(str(out))}; exit 4',
                           cwd=tmp_path, timeout_s=10, env={"X": "y"})
@@ -239,7 +240,7 @@ def test_native_path_exit_code_and_env(monkeypatch: pytest.MonkeyPatch, tmp_path
 
 def test_native_timeout_is_125(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     """A command exceeding the timeout is killed and gives RUNNER_FAILURE."""
-    monkeypatch.setattr(vr, "ensure_vcan_native", lambda: True)
+    monkeypatch.setattr(vr, "ensure_vcan_native", lambda channel=vr.CHANNEL: True)
     assert vr.run_with_vcan(["sleep", "30"], cwd=tmp_path, timeout_s=0.5) == vr.RUNNER_FAILURE
 
 

@@ -10,12 +10,15 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import queue
 import re
 import signal
 import subprocess
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import can
@@ -44,9 +47,9 @@ def duav(*args: str) -> list[str]:
     return [sys.executable, "-m", "duav", *args]
 
 
-def hil_json(*args: str, timeout: float = 900) -> dict:
-    """Run ``duav hil`` on vcan0; its JSON report plus the nodes' logs (``stderr``)."""
-    out = forkserver.run(duav("hil", "--interface", "socketcan", "--channel", "vcan0", "--json", *args),
+def hil_json(*args: str, timeout: float = 900, channel: str = "vcan0") -> dict:
+    """Run ``duav hil`` on ``channel``; its JSON report plus the nodes' logs (``stderr``)."""
+    out = forkserver.run(duav("hil", "--interface", "socketcan", "--channel", channel, "--json", *args),
                          capture_output=True, text=True, timeout=timeout, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-3000:]
     doc = json.loads(out.stdout)
@@ -87,13 +90,77 @@ def candump(vcan_channel: str, artifacts: Path, request: pytest.FixtureRequest):
         proc.wait(timeout=10)
 
 
-@pytest.mark.parametrize(("reference", "law"), [("c", "tde-ismc"), ("c", "smc"), ("d", "tde-ismc"), ("d", "smc"),
-                                               ("c", "tde-ismc-smooth"), ("c", "smc-smooth")])
-def test_lockstep_equals_sim(vcan_channel: str, reference: str, law: str, candump: Path) -> None:
-    got = hil_json("--lockstep", "--reference", reference, "--law", law, "--duration", str(LOCKSTEP_S))
-    want = sim_metrics(reference, law, LOCKSTEP_S, wire=True)
-    print(f"\n{reference}/{law}: HIL rmse {got['rmse']:.9f} itae {got['itae']:.9f}; sim --wire rmse "
-          f"{want['rmse']:.9f} itae {want['itae']:.9f}")
+@dataclass(frozen=True)
+class Lockstep:
+    """One ``duav hil --lockstep`` run of this module, and its ``duav sim --wire`` twin."""
+
+    reference: str
+    law: str
+    plant: str = "paper"
+    duration_s: float = LOCKSTEP_S
+    watched: bool = False  # a person watches it with ``candump -L``
+
+
+PAPER_RUNS = [Lockstep("c", "tde-ismc", watched=True), Lockstep("c", "smc"), Lockstep("d", "tde-ismc"),
+              Lockstep("d", "smc"), Lockstep("c", "tde-ismc-smooth"), Lockstep("c", "smc-smooth")]
+# long enough for the paper law's chattering to show (TV ratio 0.43 at 1.5 s, 0.65 at 1.25 s)
+REALISTIC_RUNS = {law: Lockstep("c", law, plant="realistic", duration_s=1.5) for law in ("tde-ismc", "tde-ismc-smooth")}
+
+
+@dataclass
+class LockstepResult:
+    got: dict  # duav hil's report
+    want: dict  # duav sim --wire's figures
+    channel: str
+    candump: Path | None
+
+
+def _run_lockstep(run: Lockstep, channels: queue.Queue[str], artifacts: Path) -> LockstepResult:
+    channel = channels.get()  # a link of its own: lockstep pairs on one link would hear each other
+    t0 = time.monotonic()
+    try:
+        dump = artifacts / f"lockstep_{run.reference}-{run.law}-{run.plant}.candump.log" if run.watched else None
+        watcher = subprocess.Popen(["candump", "-L", channel], stdout=dump.open("w")) if dump else None
+        try:
+            if watcher:
+                time.sleep(0.3)
+            got = hil_json("--lockstep", "--plant", run.plant, "--reference", run.reference, "--law", run.law,
+                           "--duration", str(run.duration_s), channel=channel)
+        finally:
+            if watcher:
+                time.sleep(0.3)
+                watcher.send_signal(signal.SIGINT)
+                watcher.wait(timeout=10)
+    finally:
+        channels.put(channel)
+    want = sim_metrics(run.reference, run.law, run.duration_s, wire=True, plant=run.plant)
+    print(f"\nlockstep {run.reference}/{run.law}/{run.plant} on {channel}: {time.monotonic() - t0:.1f} s",
+          flush=True)
+    return LockstepResult(got, want, channel, dump)
+
+
+@pytest.fixture(scope="module")
+def lockstep_runs(vcan_channels: list[str], artifacts: Path) -> dict[Lockstep, LockstepResult]:
+    """Every lockstep run of this module, as many at once as there are vcan links, each pair alone on its link.
+
+    Lockstep carries the exactness and needs no clock, so running two pairs at once changes no figure; the tests
+    that need the guest's clock (real time, the plant killed, the link down) run afterwards, alone.
+    """
+    channels: queue.Queue[str] = queue.Queue()
+    for ch in vcan_channels:
+        channels.put(ch)
+    runs = [*PAPER_RUNS, *REALISTIC_RUNS.values()]
+    with ThreadPoolExecutor(max_workers=len(vcan_channels)) as pool:
+        futures = {run: pool.submit(_run_lockstep, run, channels, artifacts) for run in runs}
+        return {run: f.result() for run, f in futures.items()}
+
+
+@pytest.mark.parametrize("run", PAPER_RUNS, ids=[f"{r.reference}-{r.law}" for r in PAPER_RUNS])
+def test_lockstep_equals_sim(run: Lockstep, lockstep_runs: dict[Lockstep, LockstepResult]) -> None:
+    res = lockstep_runs[run]
+    got, want = res.got, res.want
+    print(f"\n{run.reference}/{run.law} on {res.channel}: HIL rmse {got['rmse']:.9f} itae {got['itae']:.9f}; "
+          f"sim --wire rmse {want['rmse']:.9f} itae {want['itae']:.9f}")
     assert got["samples"] == want["samples"]
     assert got["rmse"] == pytest.approx(want["rmse"], rel=1e-6)
     assert got["itae"] == pytest.approx(want["itae"], rel=1e-6)
@@ -101,13 +168,12 @@ def test_lockstep_equals_sim(vcan_channel: str, reference: str, law: str, candum
     assert got["e2e_errors"] == {}
     assert "TRACKING" in got["controller_states"]
     # the person watching with candump saw the same run: cantools decodes it and duav metrics scores it the same
-    time.sleep(0.5)
-    if reference == "c" and law == "tde-ismc":
+    if res.candump is not None:
         dec = forkserver.run([sys.executable, "-m", "cantools", "decode", str(ROOT / "dbc" / "duav.dbc")],
-                             stdin=candump.open(), capture_output=True, text=True, timeout=600)
+                             stdin=res.candump.open(), capture_output=True, text=True, timeout=600)
         assert dec.returncode == 0, dec.stderr[-2000:]
         assert "RUDDER_CMD(" in dec.stdout and "YAW_FEEDBACK(" in dec.stdout and "CTRL_STATUS(" in dec.stdout
-        rep = score_log(candump).as_dict()
+        rep = score_log(res.candump).as_dict()
         for key in ("samples", "rmse", "itae", "control_tv", "lockstep"):
             assert rep[key] == got[key], key
 
@@ -280,19 +346,17 @@ def test_lockstep_by_hand_equals_the_simulator(vcan_channel: str, candump: Path)
     assert "TRACKING -> FAILSAFE" not in log, "the controller flapped"
 
 
-def test_smooth_law_halves_the_control_tv_in_lockstep_on_the_realistic_plant(vcan_channel: str) -> None:
+def test_smooth_law_halves_the_control_tv_in_lockstep_on_the_realistic_plant(
+        lockstep_runs: dict[Lockstep, LockstepResult]) -> None:
     """Issue 11: in duav hil --lockstep --plant realistic the smooth law's control TV is at most half the paper
     law's, and both equal the simulator."""
-    duration = 1.5  # long enough for the paper law's chattering to show (TV ratio 0.43 at 1.5 s, 0.65 at 1.25 s)
-    docs = hil_json("--lockstep", "--plant", "realistic", "--reference", "c", "--law", "tde-ismc,tde-ismc-smooth",
-                    "--duration", str(duration))
-    runs = {d["law"]: d for d in docs}  # type: ignore[union-attr]
-    for law, got in runs.items():
-        want = sim_metrics("c", law, duration, wire=True, plant="realistic")
+    for law, run in REALISTIC_RUNS.items():
+        got, want = lockstep_runs[run].got, lockstep_runs[run].want
         assert got["rmse"] == pytest.approx(want["rmse"], rel=1e-6), law
         assert got["control_tv"] == pytest.approx(want["control_tv"], rel=1e-6), law
-    paper, smooth = runs["tde-ismc"]["control_tv"], runs["tde-ismc-smooth"]["control_tv"]
-    print(f"\nrealistic lockstep, {duration:g} s of (c): control TV paper {paper:.1f} deg, smooth {smooth:.1f} deg")
+    paper, smooth = (lockstep_runs[REALISTIC_RUNS[law]].got["control_tv"] for law in ("tde-ismc", "tde-ismc-smooth"))
+    print(f"\nrealistic lockstep, {REALISTIC_RUNS['tde-ismc'].duration_s:g} s of (c): control TV paper "
+          f"{paper:.1f} deg, smooth {smooth:.1f} deg")
     assert smooth <= 0.5 * paper
 
 
