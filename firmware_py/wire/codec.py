@@ -380,8 +380,7 @@ class Decoder:
             result = self._decode(frame.arbitration_id, frame.data, frame.is_extended_id, frame.is_remote_frame,
                                   frame.is_error_frame, frame.is_fd, frame.dlc)
         except Exception as exc:  # the decoder must never raise on bus input
-            result = Rejected(RejectReason.MALFORMED, _safe_int(getattr(frame, "arbitration_id", -1)),
-                              f"{type(exc).__name__}: {exc}")
+            result = _malformed(getattr(frame, "arbitration_id", -1), exc)
         return self._count(result)
 
     def decode(
@@ -401,9 +400,7 @@ class Decoder:
         try:
             result = self._decode(arbitration_id, data, is_extended_id, is_remote, is_error, is_fd, dlc)
         except Exception as exc:  # the decoder must never raise on bus input
-            result = Rejected(
-                RejectReason.MALFORMED, _safe_int(arbitration_id), f"{type(exc).__name__}: {exc}"
-            )
+            result = _malformed(arbitration_id, exc)
         return self._count(result)
 
     def _count(self, result: DecodeResult) -> DecodeResult:
@@ -458,8 +455,10 @@ class Decoder:
         return Accepted(message, 0 if delta is None else delta - 1, frame_id)
 
 
-def _safe_int(value: object) -> int:
+def _malformed(arbitration_id: object, exc: Exception) -> Rejected:
+    """What a frame that made the decoder raise is: MALFORMED, with its id where it has one (else -1)."""
     try:
-        return int(value)  # type: ignore[call-overload]
+        frame_id = int(arbitration_id)  # type: ignore[call-overload]
     except Exception:
-        return -1
+        frame_id = -1
+    return Rejected(RejectReason.MALFORMED, frame_id, f"{type(exc).__name__}: {exc}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -288,6 +289,29 @@ def test_a_status_lost_to_the_bus_hands_its_faults_to_the_first_one_that_gets_th
     assert isinstance(status, CtrlStatus) and status.faults & CtrlFault.BUS_ERROR
     assert not node2.core.faults & CtrlFault.BUS_ERROR  # no burst: not an active fault, no reason for FAILSAFE
     node2.endpoint.close()
+
+
+def test_a_lost_status_adds_its_faults_to_what_is_latched_and_keeps_the_rest() -> None:
+    """The bits a lost CTRL_STATUS carried are added to those latched since (an overrun, the bus error of the failed
+    send itself): none replaces the others."""
+    clock = FakeClock()
+    node = ControllerNode(FailingBus(), config.build(), autostart=True, clock=clock, sleep=clock.sleep)
+    core = node.core
+
+    def next_status() -> CtrlStatus:
+        for _ in range(core._status_every):
+            report = core.tick(clock.t)
+        status = report.sent[-1]
+        assert isinstance(status, CtrlStatus)
+        return status
+
+    lost = dataclasses.replace(next_status(), faults=CtrlFault.ID_CONFLICT | CtrlFault.E2E_ERROR)
+    assert not next_status().faults & (CtrlFault.ID_CONFLICT | CtrlFault.E2E_ERROR | CtrlFault.OVERRUN)
+    core.on_overrun(1)
+    core.on_send_failed(lost, clock.t)
+    want = CtrlFault.ID_CONFLICT | CtrlFault.E2E_ERROR | CtrlFault.OVERRUN | CtrlFault.BUS_ERROR
+    assert next_status().faults & want == want
+    node.endpoint.close()
 
 
 def test_timer_loop_has_no_drift_over_10000_ticks() -> None:

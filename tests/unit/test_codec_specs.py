@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+import types
 from fractions import Fraction
 from pathlib import Path
 
@@ -397,11 +398,16 @@ def test_the_counter_window_to_the_frame(max_delta: int) -> None:
         result = dec.decode(*raw_frame("YAW_SETPOINT", (5 + delta) % 16))
         if delta == 0:
             assert result.reason is RejectReason.STALE_COUNTER  # type: ignore[union-attr]
+            assert result.frame_id == dbc.frame_id("YAW_SETPOINT")  # type: ignore[union-attr]
         elif delta <= max_delta:
             assert isinstance(result, Accepted) and result.lost_frames == delta - 1 == dec.lost_frames
         else:
             assert result.reason is RejectReason.COUNTER_JUMP  # type: ignore[union-attr]
             assert f"counter jumped by {delta} (max {max_delta}); resynchronised" in result.detail  # type: ignore
+            assert result.frame_id == dbc.frame_id("YAW_SETPOINT")  # type: ignore[union-attr]
+            # resynchronised on the jumped frame's counter: the same frame again is stale, the next one is fresh
+            again = dec.decode(*raw_frame("YAW_SETPOINT", (5 + delta) % 16))
+            assert again.reason is RejectReason.STALE_COUNTER  # type: ignore[union-attr]
             nxt = dec.decode(*raw_frame("YAW_SETPOINT", (6 + delta) % 16))
             assert isinstance(nxt, Accepted) and nxt.lost_frames == 0
 
@@ -473,4 +479,21 @@ def test_crc_and_unexpected_errors() -> None:
     assert re.match(r"\w+Error: ", result.detail)  # type: ignore[union-attr]
     result = Decoder().decode(fid, None)  # type: ignore[arg-type]
     assert result.reason is RejectReason.MALFORMED and result.frame_id == fid  # type: ignore[union-attr]
-    assert codec._safe_int(7.0) == 7 and codec._safe_int(object()) == -1
+    assert codec._malformed(7.0, ValueError("v")) == Rejected(RejectReason.MALFORMED, 7, "ValueError: v")
+    assert codec._malformed(object(), KeyError("k")).frame_id == -1
+
+
+def test_a_frame_that_makes_the_decoder_raise_is_malformed_counted_and_named() -> None:
+    """decode_can never raises on what a bus hands it: a frame whose fields are broken is MALFORMED, with its id
+    where it has one, the exception named, and counted like any rejection."""
+    fid, data = raw_frame("YAW_SETPOINT", 1)
+    dec = Decoder()
+    broken = can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+    broken.data = None  # type: ignore[assignment]
+    result = dec.decode_can(broken)
+    assert isinstance(result, Rejected) and result.reason is RejectReason.MALFORMED and result.frame_id == fid
+    assert result.detail.startswith("TypeError: ")
+    no_id = types.SimpleNamespace(data=data)
+    assert dec.decode_can(no_id) == Rejected(  # type: ignore[arg-type]
+        RejectReason.MALFORMED, -1, "AttributeError: 'types.SimpleNamespace' object has no attribute 'arbitration_id'")
+    assert dec.rejections == {RejectReason.MALFORMED: 2}

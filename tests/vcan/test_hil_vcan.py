@@ -7,6 +7,7 @@ host, so real-time runs there use ``VM_RATE_HZ`` (measured: the guest sustains i
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import os
@@ -17,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,17 +79,25 @@ def artifacts() -> Path:
     return ARTIFACTS
 
 
-@pytest.fixture
-def candump(vcan_channel: str, artifacts: Path, request: pytest.FixtureRequest):
-    """``candump -L vcan0`` running beside the test, as a person watching would run it."""
-    path = artifacts / f"{request.node.name.replace('[', '_').replace(']', '')}.candump.log"
+@contextlib.contextmanager
+def watching(channel: str, path: Path) -> Iterator[Path]:
+    """``candump -L <channel> > path`` running around the block, as a person watching would run it."""
     with path.open("w") as fh:
-        proc = subprocess.Popen(["candump", "-L", vcan_channel], stdout=fh)
+        proc = subprocess.Popen(["candump", "-L", channel], stdout=fh)
         time.sleep(0.3)
-        yield path
-        time.sleep(0.3)
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=10)
+        try:
+            yield path
+        finally:
+            time.sleep(0.3)
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=10)
+
+
+@pytest.fixture
+def candump(vcan_channel: str, artifacts: Path, request: pytest.FixtureRequest) -> Iterator[Path]:
+    """``candump -L vcan0`` running beside the test."""
+    with watching(vcan_channel, artifacts / f"{request.node.name.replace('[', '_').replace(']', '')}.candump.log") as p:
+        yield p
 
 
 @dataclass(frozen=True)
@@ -118,19 +128,11 @@ class LockstepResult:
 def _run_lockstep(run: Lockstep, channels: queue.Queue[str], artifacts: Path) -> LockstepResult:
     channel = channels.get()  # a link of its own: lockstep pairs on one link would hear each other
     t0 = time.monotonic()
+    dump = artifacts / f"lockstep_{run.reference}-{run.law}-{run.plant}.candump.log" if run.watched else None
     try:
-        dump = artifacts / f"lockstep_{run.reference}-{run.law}-{run.plant}.candump.log" if run.watched else None
-        watcher = subprocess.Popen(["candump", "-L", channel], stdout=dump.open("w")) if dump else None
-        try:
-            if watcher:
-                time.sleep(0.3)
+        with watching(channel, dump) if dump else contextlib.nullcontext():
             got = hil_json("--lockstep", "--plant", run.plant, "--reference", run.reference, "--law", run.law,
                            "--duration", str(run.duration_s), channel=channel)
-        finally:
-            if watcher:
-                time.sleep(0.3)
-                watcher.send_signal(signal.SIGINT)
-                watcher.wait(timeout=10)
     finally:
         channels.put(channel)
     want = sim_metrics(run.reference, run.law, run.duration_s, wire=True, plant=run.plant)
