@@ -13,7 +13,7 @@ import can
 import pytest
 
 from firmware_py.wire.codec import Accepted, Decoder
-from firmware_py.wire.messages import CtrlStatus, RudderCmd
+from firmware_py.wire.messages import CtrlFault, CtrlState, CtrlStatus, Law, RudderCmd
 
 SCRIPT = textwrap.dedent("""
     import sys, threading, time, logging
@@ -41,18 +41,20 @@ SCRIPT = textwrap.dedent("""
 
     threading.Thread(target=feed, daemon=True).start()
     print("ready", flush=True)
-    node.run("timer")
+    node.run(sys.argv[2])
     time.sleep(0.1)
     notifier.stop()
     logger.stop()
 """)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
-def test_stop_signal_sends_neutral_and_final_status(tmp_path: Path, sig: signal.Signals) -> None:
-    """SIGTERM (systemd, kill), SIGINT (Ctrl-C) and SIGHUP (issue 10 item 7: an ssh session dropping)."""
+@pytest.mark.parametrize(("sig", "timing"), [(signal.SIGTERM, "timer"), (signal.SIGHUP, "timer"),
+                                           (signal.SIGINT, "timer"), (signal.SIGTERM, "feedback")])
+def test_stop_signal_sends_neutral_and_final_status(tmp_path: Path, sig: signal.Signals, timing: str) -> None:
+    """SIGTERM (systemd, kill), SIGINT (Ctrl-C) and SIGHUP (issue 10 item 7: an ssh session dropping), in both
+    timing modes: neutral rudders, then a final CTRL_STATUS that tells the state and the law it stopped in."""
     log = tmp_path / "run.log"
-    proc = subprocess.Popen([sys.executable, "-c", SCRIPT, str(log)], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-c", SCRIPT, str(log), timing], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[2])
     assert proc.stdout is not None
     assert proc.stdout.readline().strip() == "ready"
@@ -68,6 +70,11 @@ def test_stop_signal_sends_neutral_and_final_status(tmp_path: Path, sig: signal.
     assert rudders[-1] == (0.0, 0.0, 0.0, 0.0)
     controller_frames = [m for m in msgs if isinstance(m, RudderCmd | CtrlStatus)]
     assert isinstance(controller_frames[-1], CtrlStatus) and isinstance(controller_frames[-2], RudderCmd)
+    final = controller_frames[-1]
+    assert final.state is CtrlState.TRACKING and final.law is Law.TDE_ISMC_SMOOTH  # the default law
+    healthy = CtrlFault.FEEDBACK_TIMEOUT | CtrlFault.E2E_ERROR | CtrlFault.BUS_ERROR | CtrlFault.ID_CONFLICT
+    assert not final.faults & healthy, final  # a clean stop (OVERRUN, SATURATED: what the noisy machine and law did)
+    assert final.yaw_error_deg == pytest.approx(10.0, abs=0.01)  # setpoint 10 deg, vehicle at 0 deg
 
 
 def test_a_stop_signal_while_the_bus_opens_still_sends_the_neutral_frame(monkeypatch: pytest.MonkeyPatch) -> None:
