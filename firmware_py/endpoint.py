@@ -51,7 +51,6 @@ class BusEndpoint:
         self.log = log
         self.encoder = Encoder()
         self.decoder = Decoder()
-        self.send_failures = 0
         self.receive_failures = 0
         self.on_receive_error = on_receive_error
         self._send_warning = Throttled(log)
@@ -83,7 +82,6 @@ class BusEndpoint:
             except (can.CanError, OSError) as exc:
                 failed.append(msg)
                 self._send_warning.warning("send of %s failed: %s", type(msg).__name__, exc)
-        self.send_failures += len(failed)
         return failed
 
     def close(self) -> None:

@@ -115,11 +115,6 @@ def sent_by(node: str) -> tuple[str, ...]:
     return tuple(m.name for m in database().messages if node in m.senders)
 
 
-def received_by(node: str) -> tuple[str, ...]:
-    """The messages node ``node`` consumes (a receiver of at least one of their signals)."""
-    return tuple(m.name for m in database().messages if any(node in s.receivers for s in m.signals))
-
-
 def crc_signal(message_name: str) -> str:
     """Name of the E2E CRC signal of a protected message."""
     return f"{message_name}_CRC"
