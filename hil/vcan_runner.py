@@ -115,6 +115,11 @@ def _bind_error(channel: str) -> OSError | None:
     return None
 
 
+def bind_error(channel: str) -> OSError | None:
+    """Why this process cannot use ``channel`` (no AF_CAN in the kernel or in Python, or the bind fails), or None."""
+    return _can_socket_error() or _bind_error(channel)
+
+
 def _vcan_module_available() -> bool:
     """True if the vcan driver is loaded, built in, or present as a module of this kernel."""
     if Path("/sys/module/vcan").exists():

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import os
-import socket
 import sys
 from pathlib import Path
 
 import pytest
 
 from hil import forkserver
-from hil.vcan_runner import SECOND_CHANNEL
+from hil.vcan_runner import CHANNEL, SECOND_CHANNEL, bind_error
 
 # --------------------------------------------------------------------------- fork servers (issue 9)
 _FORKSERVERS = pytest.StashKey[list[forkserver.ServerHandle]]()
@@ -51,20 +50,7 @@ def pytest_unconfigure(config: pytest.Config) -> None:
 
 
 # --------------------------------------------------------------------------- vcan
-VCAN_CHANNEL = "vcan0"
 VCAN_HOWTO = "vcan tests must run through `python -m hil.vcan_runner -- python -m pytest -m vcan`"
-
-
-def _vcan_bind_error(channel: str) -> str | None:
-    """Return why an AF_CAN raw socket cannot bind to ``channel``, or None if it can."""
-    if not hasattr(socket, "AF_CAN"):
-        return "this Python has no socket.AF_CAN"
-    try:
-        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as sock:
-            sock.bind((channel,))
-    except OSError as exc:
-        return f"[Errno {exc.errno}] {exc.strerror}"
-    return None
 
 
 @pytest.fixture(scope="session")
@@ -74,10 +60,10 @@ def vcan_channel() -> str:
     The whole vcan session is meant to run inside one runner invocation (natively or in one
     virtme-ng VM boot), which creates vcan0 before pytest starts.
     """
-    err = _vcan_bind_error(VCAN_CHANNEL)
+    err = bind_error(CHANNEL)
     if err is not None:
-        pytest.fail(f"no working {VCAN_CHANNEL} in this kernel ({err}); {VCAN_HOWTO}", pytrace=False)
-    return VCAN_CHANNEL
+        pytest.fail(f"no working {CHANNEL} in this kernel ({err}); {VCAN_HOWTO}", pytrace=False)
+    return CHANNEL
 
 
 @pytest.fixture(scope="session")
@@ -87,5 +73,5 @@ def vcan_channels(vcan_channel: str) -> list[str]:
     Runs that need the bus to themselves but not the clock (lockstep) go two at a time, one per link: the TCG guest
     has two vCPUs, and a lockstep pair keeps about one of them busy.
     """
-    return [vcan_channel, *([] if _vcan_bind_error(SECOND_CHANNEL) else [SECOND_CHANNEL])]
+    return [vcan_channel, *([] if bind_error(SECOND_CHANNEL) else [SECOND_CHANNEL])]
 
