@@ -15,6 +15,7 @@ uses its default, 1). A writer that fails costs the file, never the run's report
 
 from __future__ import annotations
 
+import importlib
 import math
 import os
 import shutil
@@ -24,6 +25,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,9 +33,26 @@ import can
 
 from firmware_py import config
 from firmware_py.wire import dbc
-from hil import forkserver
 from hil.busmetrics import BusReport, score_log
 from hil.plant import PLANTS
+
+
+#: A drop-in for ``subprocess.Popen`` that starts the nodes, as ``module:function`` (unset: ``subprocess.Popen``).
+#: The test bed names its fork server here (``testbed.forkserver:popen``), so that the nodes of a ``duav hil`` in the
+#: emulated guest are forks of a warm interpreter; the harness itself knows no test machinery.
+LAUNCHER_ENV = "DUAV_LAUNCHER"
+
+
+def launcher() -> Callable[..., subprocess.Popen]:  # type: ignore[type-arg]
+    """What starts the node processes: ``$DUAV_LAUNCHER`` (``module:function``), else ``subprocess.Popen``."""
+    spec = os.environ.get(LAUNCHER_ENV, "").strip()
+    if not spec:
+        return subprocess.Popen
+    module, _, name = spec.partition(":")
+    try:
+        return getattr(importlib.import_module(module), name)  # type: ignore[no-any-return]
+    except (ImportError, AttributeError) as exc:
+        raise RuntimeError(f"{LAUNCHER_ENV}={spec!r} names no importable function: {exc}") from None
 
 
 def realtime_feedback_timeout_ms(rate_hz: float) -> float:
@@ -102,7 +121,7 @@ def _wait_for_frame(bus_reader: can.BufferedReader, frame_id: int, timeout_s: fl
     return False
 
 
-def _stop(proc: forkserver.Process, name: str, timeout_s: float = 30.0) -> int:
+def _stop(proc: subprocess.Popen, name: str, timeout_s: float = 30.0) -> int:  # type: ignore[type-arg]
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
     try:
@@ -133,16 +152,17 @@ def run_socketcan(run: HilRun, log_path: Path) -> None:
     reader = can.BufferedReader()
     logger = _Recorder(log_path, run.channel)
     notifier = can.Notifier(bus, [logger, reader])
-    controller = forkserver.popen(controller_argv(run))
+    popen = launcher()
+    controller = popen(controller_argv(run))
     plant = None
     try:
         if run.lockstep:  # the plant arms the controller itself once both are up: start both at once
-            plant = forkserver.popen(plant_argv(run))
+            plant = popen(plant_argv(run))
         elif not _wait_for_frame(reader, dbc.frame_id("CTRL_STATUS"), run.startup_timeout_s):
             raise RuntimeError(f"the controller sent no CTRL_STATUS within {run.startup_timeout_s:g} s")
         else:
             print("controller up; starting the plant", file=sys.stderr)
-            plant = forkserver.popen(plant_argv(run))
+            plant = popen(plant_argv(run))
         horizon = run.duration_s or 30.0
         code = plant.wait(timeout=run.startup_timeout_s + 200 * horizon)
         if code != 0:

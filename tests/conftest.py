@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from hil import forkserver
-from hil.vcan_runner import CHANNEL, SECOND_CHANNEL, bind_error
+from testbed import forkserver
+from testbed.vcan_runner import CHANNEL, SECOND_CHANNEL, bind_error
 
 # --------------------------------------------------------------------------- fork servers (issue 9)
 _FORKSERVERS = pytest.StashKey[list[forkserver.ServerHandle]]()
@@ -18,7 +18,7 @@ _FORKSERVERS = pytest.StashKey[list[forkserver.ServerHandle]]()
 def pytest_configure(config: pytest.Config) -> None:
     """Under the vcan runner, start the session's fork servers before collection (their preload overlaps it).
 
-    Every ``python -m``/``-c`` that the vcan tests and ``duav hil`` start (through ``hil.forkserver``) is
+    Every ``python -m``/``-c`` that the vcan tests and ``duav hil`` start (through ``testbed.forkserver``) is
     then a fork of a warm interpreter: a real, separate process, without the 8-30 s of imports each one
     costs in the TCG guest.  The controller (``-m firmware_py``, ``-m duav controller``) goes to a server
     that preloads the firmware alone, so the controller process still holds no harness and no scipy;
@@ -40,6 +40,9 @@ def pytest_configure(config: pytest.Config) -> None:
     firmware, everything = handles
     os.environ[forkserver.ENV_VAR] = forkserver.route_value(
         everything, {"-m firmware_py": firmware, "-m duav controller": firmware})
+    from hil.orchestrate import LAUNCHER_ENV  # here, not at the top: only a vcan session pays its imports
+
+    os.environ[LAUNCHER_ENV] = "testbed.forkserver:popen"  # duav hil starts its nodes through the servers too
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
@@ -47,10 +50,11 @@ def pytest_unconfigure(config: pytest.Config) -> None:
         handle.stop()
     if config.stash.get(_FORKSERVERS, None):
         os.environ.pop(forkserver.ENV_VAR, None)
+        os.environ.pop("DUAV_LAUNCHER", None)
 
 
 # --------------------------------------------------------------------------- vcan
-VCAN_HOWTO = "vcan tests must run through `python -m hil.vcan_runner -- python -m pytest -m vcan`"
+VCAN_HOWTO = "vcan tests must run through `python -m testbed.vcan_runner -- python -m pytest -m vcan`"
 
 
 @pytest.fixture(scope="session")

@@ -6,6 +6,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -25,10 +26,12 @@ def imported_modules(argv: list[str]) -> set[str]:
 def test_the_import_contracts_hold() -> None:
     lint = shutil.which("lint-imports")
     assert lint, "import-linter is a test dependency (pip install -e .[test])"
-    proc = subprocess.run([lint, "--config", str(ROOT / "pyproject.toml")], capture_output=True, text=True,
-                          cwd=ROOT, timeout=300)
+    proc = subprocess.run([lint, str(ROOT / "pyproject.toml")], capture_output=True, text=True, cwd=ROOT,
+                          timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:]
-    assert "5 kept, 0 broken" in proc.stdout
+    contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    assert len(contracts) >= 6  # the firmware, the harness against the test bed, the layers, laws, models, cycles
+    assert f"{len(contracts)} kept, 0 broken" in proc.stdout
 
 
 @pytest.mark.parametrize("entry", [["-m", "firmware_py"], ["-m", "duav", "controller"]])

@@ -3,6 +3,7 @@ the installed ``duav`` works from any directory."""
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -15,8 +16,16 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def venv(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    dist, env = tmp_path_factory.mktemp("dist"), tmp_path_factory.mktemp("venv")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(dist), str(ROOT)], check=True,
+    dist, env, src = (tmp_path_factory.mktemp(n) for n in ("dist", "venv", "src"))
+    # built from the checkout's files alone: a stale build/ directory (setuptools never empties it) would carry
+    # modules that no longer exist into the wheel
+    files = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                           capture_output=True, check=True, timeout=60).stdout.decode().split("\0")
+    for name in filter(None, files):
+        if (ROOT / name).is_file():
+            (src / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / name, src / name)
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(dist), str(src)], check=True,
                    timeout=300)
     (wheel,) = dist.glob("duav-*.whl")
     subprocess.run([sys.executable, "-m", "venv", str(env)], check=True, timeout=120)
@@ -30,6 +39,17 @@ def test_the_wheel_carries_the_one_dbc(venv: tuple[Path, Path]) -> None:
     with zipfile.ZipFile(wheel) as z:
         assert z.read("firmware_py/dbc/duav.dbc") == (ROOT / "dbc" / "duav.dbc").read_bytes()
         assert "duav.py" in z.namelist()
+
+
+def test_the_wheel_carries_no_test_machinery(venv: tuple[Path, Path]) -> None:
+    """A user's install holds the controller and the harness, never the VM runner, the fork server or the bootstrap."""
+    wheel, _ = venv
+    with zipfile.ZipFile(wheel) as z:
+        names = z.namelist()
+    packages = {n.split("/")[0] for n in names if n.endswith(".py")}
+    assert packages == {"duav.py", "firmware_py", "hil"}, packages
+    assert not [n for n in names if any(w in n for w in ("forkserver", "vcan_runner", "bootstrap", "testbed"))]
+    assert "hil/orchestrate.py" in names and "hil/plant.py" in names  # the harness itself is there
 
 
 def test_the_installed_duav_runs_from_any_directory(venv: tuple[Path, Path], tmp_path: Path) -> None:

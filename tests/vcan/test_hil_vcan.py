@@ -1,6 +1,6 @@
 """HIL on a real vcan0: controller and plant as separate OS processes, every frame on SocketCAN.
 
-Run through ``python -m hil.vcan_runner -- python -m pytest -m vcan tests/test_hil_vcan.py`` (natively where
+Run through ``python -m testbed.vcan_runner -- python -m pytest -m vcan tests/test_hil_vcan.py`` (natively where
 the kernel has vcan, else inside one virtme-ng VM boot). Python in the VM is 17-27x slower than on the
 host, so real-time runs there use ``VM_RATE_HZ`` (measured: the guest sustains it) instead of 1 kHz.
 """
@@ -31,7 +31,7 @@ from firmware_py.control.references import evaluate, get_reference
 from firmware_py.wire import dbc
 from firmware_py.wire.codec import Accepted, Decoder
 from firmware_py.wire.messages import CtrlFault, CtrlState, CtrlStatus, RudderCmd, YawFeedback
-from hil import forkserver
+from testbed import forkserver
 from hil.busmetrics import score_log
 from hil.orchestrate import realtime_feedback_timeout_ms
 

@@ -2,7 +2,7 @@
 
 Run through the runner (natively or inside one virtme-ng VM boot)::
 
-    python -m hil.vcan_runner -- python -m pytest -m vcan -q tests/test_vcan_smoke.py
+    python -m testbed.vcan_runner -- python -m pytest -m vcan -q tests/test_vcan_smoke.py
 """
 
 from __future__ import annotations

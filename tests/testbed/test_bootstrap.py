@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.bootstrap import phase_line, run_pytest, tally
+from testbed.bootstrap import phase_line, run_pytest, tally
 
 
 def test_tally_reads_the_closing_line_of_a_real_pytest_run(tmp_path: Path) -> None:

@@ -1,4 +1,4 @@
-"""The fork server (``hil.forkserver``) on the host: forked processes must be indistinguishable from cold ones.
+"""The fork server (``testbed.forkserver``) on the host: forked processes must be indistinguishable from cold ones.
 
 Most checks are differential: the same argv is started cold (``subprocess.run``) and through the server,
 and return code, stdout and stderr must be identical - that is the guarantee the vcan tests rely on when
@@ -25,8 +25,8 @@ from typing import Any
 
 import pytest
 
-from hil import forkserver
-from hil.forkserver import ENV_VAR, ForkedProcess, ForkServerError, ServerHandle
+from testbed import forkserver
+from testbed.forkserver import ENV_VAR, ForkedProcess, ForkServerError, ServerHandle
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
@@ -414,7 +414,7 @@ def test_nesting_grandchild_goes_through_the_server(routed: ServerHandle) -> Non
     """A forked child's own forkserver.popen reaches the same server (env var inherited): the nodes of duav hil."""
     code = textwrap.dedent("""\
         import os, sys
-        from hil import forkserver
+        from testbed import forkserver
         p = forkserver.popen([sys.executable, '-c', 'import os; print(os.getppid())'], stdout=-1)  # PIPE
         out, _ = p.communicate(timeout=30)
         print(type(p).__name__, out.decode().strip(), p.returncode)""")
@@ -495,7 +495,7 @@ def test_requester_dying_leaves_child_running_and_server_serving(routed: ServerH
     marker = tmp_path / "done"
     code = textwrap.dedent("""\
         import os, signal, sys
-        from hil import forkserver
+        from testbed import forkserver
         work = 'import pathlib, sys, time; time.sleep(0.5); pathlib.Path(sys.argv[1]).write_text("ok")'
         p = forkserver.popen([sys.executable, '-c', work, sys.argv[1]])
         print(p.pid, flush=True)

@@ -8,7 +8,7 @@ own CAN socket once it opens one), started in a fraction of a second instead of 
 
 Pieces (standard library only):
 
-* ``python -m hil.forkserver serve --socket PATH [--preload m1,m2] [--project-packages p1,p2]``: the
+* ``python -m testbed.forkserver serve --socket PATH [--preload m1,m2] [--project-packages p1,p2]``: the
   server.  It binds the UNIX socket first (clients may connect at once; they queue in the backlog),
   imports the preload (default ``DEFAULT_PRELOAD`` plus every module of ``PROJECT_PACKAGES`` found on
   disk, at any depth, never a ``__main__``; failures are logged and skipped), freezes the heap for the
@@ -21,7 +21,7 @@ Pieces (standard library only):
   server.  ``$DUAV_FORKSERVER`` may also be a route table (``parse_routes``), e.g. the controller to a
   server preloading the firmware alone (``FIRMWARE_PRELOAD``), so that its process holds no harness.
 * ``start_server()`` / ``serving()`` / ``ServerHandle``: a server for a test session (``stop()`` after).
-* ``python -m hil.forkserver ping|bench``: readiness and a cold-vs-fork timing.
+* ``python -m testbed.forkserver ping|bench``: readiness and a cold-vs-fork timing.
 
 Protocol (one UNIX stream connection per process; frames are a 4-byte big-endian length + JSON):
 
@@ -298,7 +298,7 @@ def _warn_once(reason: str) -> None:
     """One line on stderr per distinct reason and process: the server was expected but not usable."""
     if reason not in _warned:
         _warned.add(reason)
-        print(f"hil.forkserver: {reason}; starting Python processes cold (plain subprocess)", file=sys.stderr)
+        print(f"testbed.forkserver: {reason}; starting Python processes cold (plain subprocess)", file=sys.stderr)
 
 
 # --------------------------------------------------------------------------- the proxy (client side)
@@ -1388,7 +1388,7 @@ def start_server(socket_path: str | os.PathLike[str] | None = None, *, preload: 
                  log_path: str | os.PathLike[str] | None = None,
                  cwd: str | os.PathLike[str] | None = None, env: Mapping[str, str] | None = None,
                  drain_timeout_s: float = 5.0) -> ServerHandle:
-    """Start ``python -m hil.forkserver serve`` and return once its socket accepts connections.
+    """Start ``python -m testbed.forkserver serve`` and return once its socket accepts connections.
 
     ``preload``/``project_packages`` default to DEFAULT_PRELOAD / PROJECT_PACKAGES (whose modules on
     disk are all preloaded).  With ``wait_ready`` it also waits
@@ -1407,7 +1407,7 @@ def start_server(socket_path: str | os.PathLike[str] | None = None, *, preload: 
     if len(os.fsencode(str(path))) > _UNIX_PATH_MAX:
         raise ValueError(f"socket path longer than {_UNIX_PATH_MAX} bytes (AF_UNIX limit): {path}")
     log = Path(log_path) if log_path is not None else path.with_name(path.name + ".log")
-    argv = [sys.executable, "-m", "hil.forkserver", "serve", "--socket", str(path), "--exit-with-parent",
+    argv = [sys.executable, "-m", "testbed.forkserver", "serve", "--socket", str(path), "--exit-with-parent",
             "--drain-timeout", str(drain_timeout_s)]
     if preload is not None:
         argv += ["--preload", ",".join(preload)]
@@ -1509,7 +1509,7 @@ def _split(text: str) -> list[str]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: ``serve``, ``ping``, ``bench``."""
-    parser = argparse.ArgumentParser(prog="python -m hil.forkserver", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m testbed.forkserver", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("serve", help="run a fork server on a UNIX socket")
     p.add_argument("--socket", required=True, help="socket path (<= 107 bytes; put it in a private directory)")

@@ -1,4 +1,4 @@
-"""Host tests of hil.vcan_runner (fast; no VM boot, no vcan needed).
+"""Host tests of testbed.vcan_runner (fast; no VM boot, no vcan needed).
 
 The generated guest script is executed with the host's /bin/sh, with stub ``modprobe``/``ip``
 executables, which checks quoting, environment export, cwd and exit-code bookkeeping exactly
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from hil import vcan_runner as vr
+from testbed import vcan_runner as vr
 
 TRICKY_ARGS = ["a b", "c'd", 'e"f', "$HOME", "`id`", "x;y", "new\nline", "*", ""]
 

@@ -11,7 +11,7 @@ guest ``modprobe vcan`` works and the command runs next to a real ``vcan0``.
 The VM path costs about 17-20 s of boot, and Python runs 17-27x slower in the guest, so the
 intended use is to wrap a whole test session in ONE boot::
 
-    python -m hil.vcan_runner -- python -m pytest -m vcan
+    python -m testbed.vcan_runner -- python -m pytest -m vcan
 
 Where the kernel has vcan (a developer laptop), the command runs natively instead.
 
@@ -604,7 +604,7 @@ how it works:
   up vcan0 and runs CMD with the host's PATH/HOME/PYTHONPATH.  Booting takes about 20 s and
   Python is ~20x slower in the guest, so wrap a whole test session, e.g.:
 
-      python -m hil.vcan_runner -- python -m pytest -m vcan
+      python -m testbed.vcan_runner -- python -m pytest -m vcan
 
   Missing tooling is installed on first use: apt-get install qemu-system-x86
   linux-image-amd64 busybox-static can-utils, and pip install virtme-ng.
@@ -620,7 +620,7 @@ VM timed out or died before CMD finished).
 def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     """Parse the CLI arguments (CMD follows ``--``)."""
     parser = argparse.ArgumentParser(
-        prog="python -m hil.vcan_runner",
+        prog="python -m testbed.vcan_runner",
         description="Run CMD where a real SocketCAN vcan0 exists (natively or in a virtme-ng VM).",
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,

@@ -1,9 +1,9 @@
 """The README's two commands, runnable on a fresh clone (standard library only until installed).
 
-``python3 -m hil.bootstrap demo``  installs the project, then runs the HIL demo: ``duav hil``, the paper's
+``python3 -m testbed demo``  installs the project, then runs the HIL demo: ``duav hil``, the paper's
                                    TDE-ISMC beside tde-ismc-smooth on the realistic plant, on vcan0 where the
                                    kernel has vcan, else on the embedded virtual bus (lockstep).
-``python3 -m hil.bootstrap test``  installs the project with its test extras, runs every host test, then
+``python3 -m testbed test``  installs the project with its test extras, runs every host test, then
                                    every ``vcan`` test on a real vcan0 (natively, or inside one virtme-ng
                                    VM boot, installing qemu, a Debian kernel, can-utils and virtme-ng),
                                    and ends with one line ``N passed, N failed, N skipped``.
@@ -73,7 +73,7 @@ def test(args: argparse.Namespace) -> int:
     phases["host_tests_s"] = time.monotonic() - t0
     for k, v in host.items():
         totals[k] = totals.get(k, 0) + v
-    runner = [sys.executable, "-m", "hil.vcan_runner", "--timeout", str(args.vcan_timeout), "--"]
+    runner = [sys.executable, "-m", "testbed.vcan_runner", "--timeout", str(args.vcan_timeout), "--"]
     t0 = time.monotonic()
     vcan_code, vcan = run_pytest([*runner, sys.executable, "-m", "pytest", "-m", "vcan", "-q", "-s",
                                   "-p", "no:cacheprovider", *GUEST_PLUGINS_OFF, "--durations", "5", *VCAN_TESTS],
@@ -105,7 +105,7 @@ def phase_line(phases: dict[str, float]) -> str:
 def demo(args: argparse.Namespace) -> int:
     pip_install("test")
     sys.path.insert(0, str(ROOT))
-    from hil.vcan_runner import ensure_vcan_native
+    from testbed.vcan_runner import ensure_vcan_native
 
     out = ROOT / "out" / "demo"
     native = ensure_vcan_native()
@@ -124,7 +124,7 @@ def demo(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python3 -m hil.bootstrap", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python3 -m testbed", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("test", help="install and run every test (host, then vcan natively or in a VM)")
@@ -136,6 +136,3 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     return args.func(args)
 
-
-if __name__ == "__main__":
-    sys.exit(main())
