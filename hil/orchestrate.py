@@ -36,7 +36,6 @@ from firmware_py.wire import dbc
 from hil.busmetrics import BusReport, score_log
 from hil.plant import PLANTS
 
-
 #: A drop-in for ``subprocess.Popen`` that starts the nodes, as ``module:function`` (unset: ``subprocess.Popen``).
 #: The test bed names its fork server here (``testbed.forkserver:popen``), so that the nodes of a ``duav hil`` in the
 #: emulated guest are forks of a warm interpreter; the harness itself knows no test machinery.

@@ -31,9 +31,9 @@ from firmware_py.control.references import evaluate, get_reference
 from firmware_py.wire import dbc
 from firmware_py.wire.codec import Accepted, Decoder
 from firmware_py.wire.messages import CtrlFault, CtrlState, CtrlStatus, RudderCmd, YawFeedback
-from testbed import forkserver
 from hil.busmetrics import score_log
 from hil.orchestrate import realtime_feedback_timeout_ms
+from testbed import forkserver
 
 pytestmark = pytest.mark.vcan
 ROOT = Path(__file__).resolve().parents[2]
