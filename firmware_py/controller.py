@@ -293,6 +293,7 @@ class ControllerCore:
             state=self.state,
             faults=CtrlFault(self._latched | self.faults),
             law=self.law_id,
+            sysid_active=False,
             overruns=int(saturate("OVERRUNS", self.overruns)),
             max_lateness_us=int(saturate("MAX_LATENESS_US", self.max_lateness_us)),
             rejected_frames=int(saturate("REJECTED_FRAMES", sum(self.rejections.values()))),

@@ -31,6 +31,7 @@ def _flags(name: str, message: str, signal: str) -> Any:
 ModeReq = _enum("ModeReq", "CTRL_CMD", "MODE_REQ")  # DISARM, ARM, TRACK
 Law = _enum("Law", "CTRL_CMD", "LAW")  # the control law; its CLI name is law_name(law)
 Reference = _enum("Reference", "CTRL_CMD", "REFERENCE")  # SETPOINT or a generated reference A..D
+SysidSignal = _enum("SysidSignal", "SYSID_CMD", "SYSID_SIGNAL")  # NONE, CHIRP, MULTISINE, PRBS
 CtrlState = _enum("CtrlState", "CTRL_STATUS", "STATE")  # BOOT, DISARMED, ARMED, TRACKING, FAILSAFE
 CtrlFault = _flags("CtrlFault", "CTRL_STATUS", "FAULTS")
 PlantFault = _flags("PlantFault", "PLANT_STATUS", "ACTIVE_FAULTS")
@@ -68,6 +69,19 @@ class CtrlCmd:
 
 
 @dataclass(frozen=True, slots=True)
+class SysidCmd:
+    """Flight computer -> controller: a system-identification excitation request (contract 1.2), on change and
+    cyclically; a new ``request_id`` starts one, NONE stops it."""
+
+    request_id: int = field(metadata=signals("SYSID_REQUEST_ID"))
+    signal: SysidSignal = field(metadata=signals("SYSID_SIGNAL"))
+    amplitude_deg: float = field(metadata=signals("SYSID_AMPLITUDE"))
+    f_start_hz: float = field(metadata=signals("SYSID_F_START"))
+    f_end_hz: float = field(metadata=signals("SYSID_F_END"))
+    duration_s: float = field(metadata=signals("SYSID_DURATION"))
+
+
+@dataclass(frozen=True, slots=True)
 class YawFeedback:
     """IMU -> controller: measured yaw psi [deg], yaw rate [deg/s] and their validity bits."""
 
@@ -100,6 +114,7 @@ class CtrlStatus:
     state: CtrlState = field(metadata=signals("STATE"))
     faults: CtrlFault = field(metadata=signals("FAULTS"))
     law: Law = field(metadata=signals("LAW"))
+    sysid_active: bool = field(metadata=signals("SYSID_ACTIVE"))
     overruns: int = field(metadata=signals("OVERRUNS"))
     max_lateness_us: int = field(metadata=signals("MAX_LATENESS_US"))
     rejected_frames: int = field(metadata=signals("REJECTED_FRAMES"))
@@ -116,8 +131,8 @@ class PlantStatus:
     plant_step: int = field(metadata=signals("PLANT_STEP"))
 
 
-Message = CtrlCmd | YawFeedback | RudderCmd | YawSetpoint | CtrlStatus | PlantStatus
-MESSAGE_TYPES: tuple[type, ...] = (CtrlCmd, YawFeedback, RudderCmd, YawSetpoint, CtrlStatus, PlantStatus)
+Message = CtrlCmd | SysidCmd | YawFeedback | RudderCmd | YawSetpoint | CtrlStatus | PlantStatus
+MESSAGE_TYPES: tuple[type, ...] = (CtrlCmd, SysidCmd, YawFeedback, RudderCmd, YawSetpoint, CtrlStatus, PlantStatus)
 
 
 def message_name(cls: type) -> str:

@@ -126,7 +126,7 @@ def test_lockstep_with_a_scripted_controller_steps_once_per_answer() -> None:
                 continue
             msg = dec.decode_can(frame).message  # type: ignore[union-attr]
             if isinstance(msg, CtrlCmd) and msg.mode_req is ModeReq.ARM:
-                ctrl.send(enc.encode_can(CtrlStatus(CtrlState.ARMED, CtrlFault(0), Law.SMC, 0, 0, 0, 0.0)))
+                ctrl.send(enc.encode_can(CtrlStatus(CtrlState.ARMED, CtrlFault(0), Law.SMC, False, 0, 0, 0, 0.0)))
             elif isinstance(msg, YawFeedback):
                 feedback_seen.append(msg)
                 ctrl.send(enc.encode_can(RudderCmd((2.0,) * 4)))

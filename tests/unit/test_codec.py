@@ -39,6 +39,8 @@ from firmware_py.wire.messages import (
     PlantStatus,
     Reference,
     RudderCmd,
+    SysidCmd,
+    SysidSignal,
     YawFeedback,
     YawSetpoint,
 )
@@ -49,6 +51,12 @@ PROTECTED = {"CTRL_CMD", "YAW_FEEDBACK", "RUDDER_CMD", "YAW_SETPOINT"}
 def phys(message: str, signal: str) -> st.SearchStrategy[float]:
     lo, hi = dbc.signal_range(message, signal)
     return st.floats(lo, hi, allow_nan=False)
+
+
+def raw_int(message: str, signal: str) -> st.SearchStrategy[int]:
+    """Every whole value of an integer signal's DBC range."""
+    lo, hi = dbc.signal_range(message, signal)
+    return st.integers(int(lo), int(hi))
 
 
 def q(message: str, signal: str, value: float) -> float:
@@ -77,13 +85,23 @@ messages: st.SearchStrategy[Message] = st.one_of(
         phys("YAW_SETPOINT", "YAW_ACC_REF"),
     ),
     st.builds(
+        SysidCmd,
+        raw_int("SYSID_CMD", "SYSID_REQUEST_ID"),
+        st.sampled_from(SysidSignal),
+        phys("SYSID_CMD", "SYSID_AMPLITUDE"),
+        phys("SYSID_CMD", "SYSID_F_START"),
+        phys("SYSID_CMD", "SYSID_F_END"),
+        phys("SYSID_CMD", "SYSID_DURATION"),
+    ),
+    st.builds(
         CtrlStatus,
         st.sampled_from(CtrlState),
         st.integers(0, 63).map(CtrlFault),
         st.sampled_from(Law),
-        st.integers(0, 4095),
-        st.integers(0, 1023),
-        st.integers(0, 4095),
+        st.booleans(),
+        raw_int("CTRL_STATUS", "OVERRUNS"),
+        raw_int("CTRL_STATUS", "MAX_LATENESS_US"),
+        raw_int("CTRL_STATUS", "REJECTED_FRAMES"),
         phys("CTRL_STATUS", "YAW_ERROR"),
     ),
     st.builds(
@@ -203,28 +221,28 @@ BOUNDARIES = [
     ("YAW_SETPOINT.YAW_ACC_REF", lambda v: YawSetpoint(0.0, 0.0, v), -3276.8, 3276.7, 0.1),
     (
         "CTRL_STATUS.YAW_ERROR",
-        lambda v: CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, 0, 0, 0, v),
+        lambda v: CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, False, 0, 0, 0, v),
         -327.68,
         327.67,
         0.01,
     ),
     (
         "CTRL_STATUS.OVERRUNS",
-        lambda v: CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, v, 0, 0, 0.0),
+        lambda v: CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, False, v, 0, 0, 0.0),
         0,
-        4095,
+        2047,
         1,
     ),
     (
         "CTRL_STATUS.MAX_LATENESS_US",
-        lambda v: CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, 0, v, 0, 0.0),
+        lambda v: CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, False, 0, v, 0, 0.0),
         0,
         1023,
         1,
     ),
     (
         "CTRL_STATUS.REJECTED_FRAMES",
-        lambda v: CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, 0, 0, v, 0.0),
+        lambda v: CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, False, 0, 0, v, 0.0),
         0,
         4095,
         1,
@@ -257,7 +275,7 @@ def test_invalid_enum_and_non_integer_rejected_at_encode() -> None:
     with pytest.raises(ValueError, match=r"CTRL_CMD.REFERENCE = 5 outside \[0, 4\]"):
         encode_frame(CtrlCmd(ModeReq.ARM, Law.SMC, 5))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"CTRL_STATUS\.OVERRUNS = 1\.5 is not an integer"):
-        encode_frame(CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, 1.5, 0, 0, 0.0))  # type: ignore[arg-type]
+        encode_frame(CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, False, 1.5, 0, 0, 0.0))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="needs 4 values"):
         encode_frame(RudderCmd((1.0, 2.0, 3.0)))  # type: ignore[arg-type]
 
@@ -394,7 +412,7 @@ def _protected_raw(name: str, raw: dict[str, int], counter: int = 0) -> tuple[in
         (_protected_raw("CTRL_CMD", {"MODE_REQ": 0, "LAW": 0, "REFERENCE": 7}), "REFERENCE = 7"),
         (_protected_raw("YAW_FEEDBACK", {"YAW_FEEDBACK_STATUS": 4, "YAW": 0, "YAW_RATE": 0}), "STATUS = 4"),
         ((0x300, bytes([0x05, 0, 0, 0, 0, 0, 0, 0])), "STATE = 5"),
-        ((0x300, bytes([0x00, 0x04, 0, 0, 0, 0, 0, 0])), "FAULTS = 64"),
+        ((0x300, bytes([0x00, 0x02, 0, 0, 0, 0, 0, 0])), "FAULTS = 64"),
         ((0x301, bytes([0, 0, 0, 0, 0x40, 0, 0, 0])), "ACTIVE_FAULTS = 64"),
     ],
 )

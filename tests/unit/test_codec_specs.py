@@ -63,8 +63,8 @@ SAMPLES = [
     RudderCmd((-40.95, 40.95, 0.01, -0.01)),
     YawSetpoint(-524.288, 327.67, 3276.7),
     YawSetpoint(524.287, -327.68, -3276.8),
-    CtrlStatus(CtrlState.FAILSAFE, CtrlFault(63), Law.SMC, 4095, 1023, 4095, -327.68),
-    CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.TDE_ISMC, 0, 0, 0, 327.67),
+    CtrlStatus(CtrlState.FAILSAFE, CtrlFault(63), Law.SMC, True, 2047, 1023, 4095, -327.68),
+    CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.TDE_ISMC, False, 0, 0, 0, 327.67),
     PlantStatus(4294967.295, PlantFault(63), True, 65535),
     PlantStatus(0.0, PlantFault(0), False, 0),
 ]
@@ -159,9 +159,9 @@ def test_encode_checks_name_the_signal_integral_and_enumerations() -> None:
     assert flags["OVERRUNS"] == (True, None) and flags["YAW_ERROR"] == (False, None)
     assert flags["STATE"] == (True, frozenset(range(5)))
     with pytest.raises(ValueError, match=r"CTRL_STATUS\.OVERRUNS = 2\.5 is not an integer"):
-        encode_frame(CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, 2.5, 0, 0, 0.0))  # type: ignore[arg-type]
+        encode_frame(CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, False, 2.5, 0, 0, 0.0))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"CTRL_STATUS\.STATE = 5 outside \[0, 4\]"):
-        encode_frame(CtrlStatus(5, CtrlFault(0), Law.SMC, 0, 0, 0, 0.0))  # type: ignore[arg-type]
+        encode_frame(CtrlStatus(5, CtrlFault(0), Law.SMC, False, 0, 0, 0, 0.0))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"YAW_FEEDBACK\.YAW = Fraction\(1, 2\) is not a number"):
         encode_frame(YawFeedback(Fraction(1, 2), 0.0, VALID))  # type: ignore[arg-type]
     for bad in (math.nan, math.inf):
@@ -203,8 +203,8 @@ def test_the_range_tolerance_edges_are_inclusive() -> None:
 
 def test_out_of_range_details_name_the_range_and_the_unit_if_any() -> None:
     overruns = dbc.signal("CTRL_STATUS", "OVERRUNS")
-    assert codec.signal_problem("CTRL_STATUS", overruns, 4096) == (
-        RejectReason.OUT_OF_RANGE, "CTRL_STATUS.OVERRUNS = 4096 outside [0, 4095]")  # no unit: nothing after it
+    assert codec.signal_problem("CTRL_STATUS", overruns, 2048) == (
+        RejectReason.OUT_OF_RANGE, "CTRL_STATUS.OVERRUNS = 2048 outside [0, 2047]")  # no unit: nothing after it
     rudder = dbc.signal("RUDDER_CMD", "RUDDER_1")
     assert codec.signal_problem("RUDDER_CMD", rudder, -41) == (
         RejectReason.OUT_OF_RANGE, "RUDDER_CMD.RUDDER_1 = -41 outside [-40.95, 40.95] deg")
@@ -244,7 +244,7 @@ def test_unsupported_field_types_are_refused() -> None:
 
 def test_representable_ranges_of_the_raw_bits() -> None:
     assert codec._representable(dbc.signal("RUDDER_CMD", "RUDDER_1")) == pytest.approx((-40.96, 40.95))
-    assert codec._representable(dbc.signal("CTRL_STATUS", "OVERRUNS")) == (0, 4095)
+    assert codec._representable(dbc.signal("CTRL_STATUS", "OVERRUNS")) == (0, 2047)
     assert codec._representable(dbc.signal("CTRL_CMD", "REFERENCE")) == (0, 7)
     db = cantools.database.load_string(DBC_TEXT.replace("(0.01,0) [-40.95|40.95]", "(-0.01,1) [-40.95|40.95]", 1)
                                        + '\nSIG_VALTYPE_ 769 SIM_TIME : 1;\n', strict=False)
@@ -260,10 +260,12 @@ def _with_contract(monkeypatch: pytest.MonkeyPatch, text: str) -> None:
 
 
 def test_an_enumeration_with_a_gap_is_checked_against_its_val_table(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A contract whose CTRL_CMD.LAW lists no 2: its 2 bits and [0, 3] carry a 2 that has no VAL_ entry, so the
-    decoder checks LAW though its range is the raw range (without the gap it would not)."""
-    assert "LAW" not in {c[0] for c in spec_of(CtrlCmd).decode_checks}
-    _with_contract(monkeypatch, DBC_TEXT.replace('VAL_ 80 LAW 0 "TDE_ISMC" 1 "SMC" 2 "TDE_ISMC_SMOOTH" ',
+    """A contract whose CTRL_CMD.LAW has 2 bits and lists no 2: its 2 bits and [0, 3] carry a 2 that has no VAL_
+    entry, so the decoder checks LAW though its range is the raw range (without the gap it would not)."""
+    two_bits = DBC_TEXT.replace("SG_ LAW : 18|3@1+ (1,0) [0|3]", "SG_ LAW : 18|2@1+ (1,0) [0|3]", 1)
+    _with_contract(monkeypatch, two_bits)
+    assert "LAW" not in {c[0] for c in codec._spec(CtrlCmd).decode_checks}  # no gap: the raw range is the range
+    _with_contract(monkeypatch, two_bits.replace('VAL_ 80 LAW 0 "TDE_ISMC" 1 "SMC" 2 "TDE_ISMC_SMOOTH" ',
                                                  'VAL_ 80 LAW 0 "TDE_ISMC" 1 "SMC" '))
     spec = codec._spec(CtrlCmd)
     checks = {c[0]: c[3] for c in spec.decode_checks}
@@ -283,7 +285,7 @@ def test_an_enumeration_with_a_gap_is_checked_against_its_val_table(monkeypatch:
 
 def test_an_enumeration_that_starts_above_zero_has_no_gap(monkeypatch: pytest.MonkeyPatch) -> None:
     """REFERENCE in [1, 4] with VAL_ 1..4: checked for its range (raw 0 and 5..7 leave it), not for gaps."""
-    text = DBC_TEXT.replace("SG_ REFERENCE : 20|3@1+ (1,0) [0|4]", "SG_ REFERENCE : 20|3@1+ (1,0) [1|4]")
+    text = DBC_TEXT.replace("SG_ REFERENCE : 21|3@1+ (1,0) [0|4]", "SG_ REFERENCE : 21|3@1+ (1,0) [1|4]")
     _with_contract(monkeypatch, text.replace('VAL_ 80 REFERENCE 0 "SETPOINT" ', "VAL_ 80 REFERENCE "))
     spec = codec._spec(CtrlCmd)
     assert {c[0]: c[3] for c in spec.decode_checks}["REFERENCE"] is None
@@ -292,7 +294,7 @@ def test_an_enumeration_that_starts_above_zero_has_no_gap(monkeypatch: pytest.Mo
     for outside in (0, 5):
         with pytest.raises(KeyError):
             convert(outside)
-    _with_contract(monkeypatch, DBC_TEXT.replace("SG_ FAULTS : 4|8@1+ (1,0) [0|63]", "SG_ FAULTS : 4|8@1+ (1,0) "
+    _with_contract(monkeypatch, DBC_TEXT.replace("SG_ FAULTS : 3|8@1+ (1,0) [0|63]", "SG_ FAULTS : 3|8@1+ (1,0) "
                                                  "[1|63]"))
     status = codec._spec(CtrlStatus)
     flags = status.converters[[f for f, _ in status.fields].index("faults")]
@@ -359,7 +361,7 @@ def test_encoder_counters_are_per_message_and_advance_only_for_protected_ones() 
     assert enc.next_counter(RudderCmd) == 0 and enc.next_counter("CTRL_CMD") == 0
     enc.encode(RudderCmd((0.0,) * 4))
     enc.encode(RudderCmd((0.0,) * 4))
-    enc.encode(CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, 0, 0, 0, 0.0))
+    enc.encode(CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, False, 0, 0, 0, 0.0))
     assert enc.next_counter(RudderCmd((1.0,) * 4)) == 2 and enc.next_counter(CtrlCmd) == 0
     assert enc.next_counter(CtrlStatus) == 0
     for _ in range(14):
@@ -378,7 +380,7 @@ def test_encode_frame_refuses_a_counter_outside_0_15() -> None:
     for counter in (-1, COUNTER_MODULO):
         with pytest.raises(ValueError, match=f"E2E counter {counter} outside 0..15"):
             encode_frame(msg, counter)
-    assert encode_frame(CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, 0, 0, 0, 0.0), 99)  # not protected
+    assert encode_frame(CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.SMC, False, 0, 0, 0, 0.0), 99)  # not protected
 
 
 def test_decoder_max_delta_counter_bounds() -> None:

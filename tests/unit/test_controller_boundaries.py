@@ -654,7 +654,7 @@ def test_a_status_before_the_first_tick_is_boot_with_nothing_counted() -> None:
     """What the node's final CTRL_STATUS says when it stops before its first tick."""
     core = ControllerCore(config.build(), start_s=5.0)
     s = core.status()
-    assert s == CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.TDE_ISMC_SMOOTH, 0, 0, 0, 0.0)
+    assert s == CtrlStatus(CtrlState.BOOT, CtrlFault(0), Law.TDE_ISMC_SMOOTH, False, 0, 0, 0, 0.0)
     assert core.neutral() == RudderCmd((0.0, 0.0, 0.0, 0.0))
     assert (core.lost_frames, core.bus_error_count, core.id_conflicts, core.ticks, core.valid_streak) == (0,) * 5
     assert core.last_sent_deg == 0.0 and core.last_saturated is False and core.tracking_since_s == 5.0

@@ -22,12 +22,13 @@ from firmware_py.wire.messages import (
     ModeReq,
     PlantFault,
     Reference,
+    SysidSignal,
 )
 
 ROOT = Path(__file__).resolve().parents[2]
 DBC = ROOT / "dbc" / "duav.dbc"
 CAPTURED = ROOT / "tests" / "data" / "captured.log"
-PROTECTED = ("CTRL_CMD", "YAW_FEEDBACK", "RUDDER_CMD", "YAW_SETPOINT")
+PROTECTED = ("CTRL_CMD", "SYSID_CMD", "YAW_FEEDBACK", "RUDDER_CMD", "YAW_SETPOINT")
 STATUS = ("CTRL_STATUS", "PLANT_STATUS")
 
 # (message, signal): (start bit, length, signed, scale, min, max)
@@ -35,8 +36,16 @@ LAYOUT = {
     ("CTRL_CMD", "CTRL_CMD_CRC"): (0, 8, False, 1, 0, 255),
     ("CTRL_CMD", "CTRL_CMD_COUNTER"): (8, 4, False, 1, 0, 15),
     ("CTRL_CMD", "MODE_REQ"): (16, 2, False, 1, 0, 2),
-    ("CTRL_CMD", "LAW"): (18, 2, False, 1, 0, 3),
-    ("CTRL_CMD", "REFERENCE"): (20, 3, False, 1, 0, 4),
+    ("CTRL_CMD", "LAW"): (18, 3, False, 1, 0, 3),
+    ("CTRL_CMD", "REFERENCE"): (21, 3, False, 1, 0, 4),
+    ("SYSID_CMD", "SYSID_CMD_CRC"): (0, 8, False, 1, 0, 255),
+    ("SYSID_CMD", "SYSID_CMD_COUNTER"): (8, 4, False, 1, 0, 15),
+    ("SYSID_CMD", "SYSID_REQUEST_ID"): (12, 4, False, 1, 0, 15),
+    ("SYSID_CMD", "SYSID_SIGNAL"): (16, 2, False, 1, 0, 3),
+    ("SYSID_CMD", "SYSID_AMPLITUDE"): (18, 10, False, 0.01, 0, 10.23),
+    ("SYSID_CMD", "SYSID_F_START"): (28, 12, False, 0.01, 0, 40.95),
+    ("SYSID_CMD", "SYSID_F_END"): (40, 12, False, 0.01, 0, 40.95),
+    ("SYSID_CMD", "SYSID_DURATION"): (52, 12, False, 0.1, 0, 409.5),
     ("YAW_FEEDBACK", "YAW_FEEDBACK_CRC"): (0, 8, False, 1, 0, 255),
     ("YAW_FEEDBACK", "YAW_FEEDBACK_COUNTER"): (8, 4, False, 1, 0, 15),
     ("YAW_FEEDBACK", "YAW_FEEDBACK_STATUS"): (12, 4, False, 1, 0, 3),
@@ -53,11 +62,12 @@ LAYOUT = {
     ("YAW_SETPOINT", "YAW_REF"): (12, 20, True, 0.001, -524.288, 524.287),
     ("YAW_SETPOINT", "YAW_RATE_REF"): (32, 16, True, 0.01, -327.68, 327.67),
     ("YAW_SETPOINT", "YAW_ACC_REF"): (48, 16, True, 0.1, -3276.8, 3276.7),
-    ("CTRL_STATUS", "STATE"): (0, 4, False, 1, 0, 4),
-    ("CTRL_STATUS", "FAULTS"): (4, 8, False, 1, 0, 63),
-    ("CTRL_STATUS", "LAW"): (12, 2, False, 1, 0, 3),
-    ("CTRL_STATUS", "MAX_LATENESS_US"): (14, 10, False, 1, 0, 1023),
-    ("CTRL_STATUS", "OVERRUNS"): (24, 12, False, 1, 0, 4095),
+    ("CTRL_STATUS", "STATE"): (0, 3, False, 1, 0, 4),
+    ("CTRL_STATUS", "FAULTS"): (3, 8, False, 1, 0, 63),
+    ("CTRL_STATUS", "LAW"): (11, 3, False, 1, 0, 3),
+    ("CTRL_STATUS", "SYSID_ACTIVE"): (14, 1, False, 1, 0, 1),
+    ("CTRL_STATUS", "MAX_LATENESS_US"): (15, 10, False, 1, 0, 1023),
+    ("CTRL_STATUS", "OVERRUNS"): (25, 11, False, 1, 0, 2047),
     ("CTRL_STATUS", "REJECTED_FRAMES"): (36, 12, False, 1, 0, 4095),
     ("CTRL_STATUS", "YAW_ERROR"): (48, 16, True, 0.01, -327.68, 327.67),
     ("PLANT_STATUS", "SIM_TIME"): (0, 32, False, 0.001, 0, 4294967.295),
@@ -84,6 +94,7 @@ def test_nodes_and_senders() -> None:
     senders = {m.name: m.senders for m in db.messages}
     assert senders == {
         "CTRL_CMD": ["FLIGHT_COMPUTER"],
+        "SYSID_CMD": ["FLIGHT_COMPUTER"],
         "YAW_FEEDBACK": ["IMU"],
         "RUDDER_CMD": ["CONTROLLER"],
         "YAW_SETPOINT": ["FLIGHT_COMPUTER"],
@@ -154,6 +165,7 @@ def test_units() -> None:
         ("CTRL_CMD", "MODE_REQ", ModeReq),
         ("CTRL_CMD", "LAW", Law),
         ("CTRL_CMD", "REFERENCE", Reference),
+        ("SYSID_CMD", "SYSID_SIGNAL", SysidSignal),
         ("CTRL_STATUS", "STATE", CtrlState),
         ("CTRL_STATUS", "LAW", Law),
     ],
@@ -175,8 +187,10 @@ def test_only_enumerations_have_val_tables() -> None:
         ("CTRL_CMD", "MODE_REQ"),
         ("CTRL_CMD", "LAW"),
         ("CTRL_CMD", "REFERENCE"),
+        ("SYSID_CMD", "SYSID_SIGNAL"),
         ("CTRL_STATUS", "STATE"),
         ("CTRL_STATUS", "LAW"),
+        ("CTRL_STATUS", "SYSID_ACTIVE"),
         ("PLANT_STATUS", "LOCKSTEP"),
     }
 
@@ -202,6 +216,7 @@ def test_cycle_times() -> None:
     cycles = {m.name: m.cycle_time for m in dbc.database().messages}
     assert cycles == {
         "CTRL_CMD": 100,
+        "SYSID_CMD": 100,
         "YAW_FEEDBACK": 1,
         "RUDDER_CMD": 1,
         "YAW_SETPOINT": 1,
@@ -248,7 +263,7 @@ def test_dbc_path_env_override(tmp_path: Path) -> None:
     proc = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, check=True
     )
-    assert proc.stdout.split() == [str(copy), "6"]
+    assert proc.stdout.split() == [str(copy), "7"]
 
 
 def test_captured_frames_decode_with_cantools_cli() -> None:
@@ -264,7 +279,7 @@ def test_captured_frames_decode_with_cantools_cli() -> None:
     assert "YAW: 12.345600000000001 deg, YAW_RATE: -0.5 deg/s" in lines[0]
     assert "RUDDER_1: 1.0 deg, RUDDER_2: -2.5 deg, RUDDER_3: 40.95 deg, RUDDER_4: -40.95 deg" in lines[1]
     assert "YAW_REF: 90.0 deg, YAW_RATE_REF: -10.25 deg/s, YAW_ACC_REF: 300.5 deg/s^2" in lines[2]
-    assert "STATE: TRACKING, FAULTS: 8, LAW: TDE_ISMC, MAX_LATENESS_US: 123 us" in lines[3]
+    assert "STATE: TRACKING, FAULTS: 8, LAW: TDE_ISMC, SYSID_ACTIVE: OFF, MAX_LATENESS_US: 123 us" in lines[3]
     assert "SIM_TIME: 12.345 s, ACTIVE_FAULTS: 1, LOCKSTEP: LOCKSTEP, PLANT_STEP: 4242" in lines[4]
     assert "MODE_REQ: TRACK, LAW: SMC, REFERENCE: B" in lines[5]
 

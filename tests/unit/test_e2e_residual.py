@@ -73,6 +73,7 @@ class Residual:
 
 PINNED = {
     "CTRL_CMD": Residual(crc_pass=20, changes_signal=0, crc_pass_in_sequence=4, changes_signal_in_sequence=0),
+    "SYSID_CMD": Residual(crc_pass=12, changes_signal=4, crc_pass_in_sequence=1, changes_signal_in_sequence=1),
     "YAW_FEEDBACK": Residual(crc_pass=96, changes_signal=0, crc_pass_in_sequence=8, changes_signal_in_sequence=0),
     "RUDDER_CMD": Residual(crc_pass=38, changes_signal=10, crc_pass_in_sequence=6, changes_signal_in_sequence=4),
     "YAW_SETPOINT": Residual(crc_pass=36, changes_signal=8, crc_pass_in_sequence=6, changes_signal_in_sequence=4),
@@ -87,6 +88,10 @@ SIGNAL_PATTERNS = {
         (7, 11, 30), (15, 11, 30),  # RUDDER_2 raw bit 5: +-0.32 deg
         (13, 9, 14), (15, 9, 14),  # RUDDER_1 raw bit 2: +-0.04 deg
     },
+    "SYSID_CMD": {
+        (14, 8, 13), (15, 8, 13),  # SYSID_REQUEST_ID raw bit 1: another request id (a new excitation, or none)
+        (11, 10, 49), (15, 10, 49),  # SYSID_F_END raw bit 9: +-5.12 Hz
+    },
     "YAW_SETPOINT": {
         (2, 8, 51), (3, 8, 51), (10, 8, 51), (11, 8, 51),  # YAW_ACC_REF raw bit 3: +-0.8 deg/s^2
         (5, 9, 52), (7, 9, 52), (13, 9, 52), (15, 9, 52),  # YAW_ACC_REF raw bit 4: +-1.6 deg/s^2
@@ -97,6 +102,7 @@ SIGNAL_PATTERNS = {
 # for two payloads: every application signal at raw 0 ("neutral") and at its DBC maximum ("max").
 COMPLETE_RECEIVER = {
     "CTRL_CMD": {"neutral": 0, "max": 0},
+    "SYSID_CMD": {"neutral": 1, "max": 1},
     "YAW_FEEDBACK": {"neutral": 0, "max": 0},
     "RUDDER_CMD": {"neutral": 2, "max": 4},  # neutral: the RUDDER_4 sign flip gives raw -4096, rejected
     "YAW_SETPOINT": {"neutral": 4, "max": 4},

@@ -50,7 +50,7 @@ def rudder(deg: float = 1.0) -> Accepted:
 
 
 def status(state: CtrlState) -> Accepted:
-    return Accepted(CtrlStatus(state, CtrlFault(0), Law.SMC, 0, 0, 0, 0.0), 0, dbc.frame_id("CTRL_STATUS"))
+    return Accepted(CtrlStatus(state, CtrlFault(0), Law.SMC, False, 0, 0, 0, 0.0), 0, dbc.frame_id("CTRL_STATUS"))
 
 
 # --- the servo watchdog -------------------------------------------------------------------------------------------
