@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -158,23 +159,53 @@ def test_sim_settings_are_the_controllers_with_the_plants_servo_limits() -> None
     assert (r.rudder_limit_deg, r.rudder_rate_limit_deg_s) == (35.0, 400.0)
 
 
+# A figure of the sweep is a sum over 20 000 samples of numpy, scipy (the ZOH's matrix exponential) and libm
+# arithmetic. Another CPU takes other vector paths through the same BLAS and libm calls, another release rounds a
+# last bit differently, and each such bit travels through the closed loop: measured between an older Intel machine
+# and an AMD EPYC with newer numpy and scipy, the figures differ by 1e-15 to 1e-14 relative (e.g. 0.8704736885975197
+# against 0.8704736885975122). The tolerance sits five orders above that and five below the 4 printed decimals.
+RECORDING_REL = 1e-9
+# The saturated share counts samples where a limit changed a command by more than half a wire quantum; a command
+# within rounding of that edge may count on one machine and not on another: one sample of 20 000 either way.
+SATURATED_SHARE_ABS = 1 / 20_000
+
+
 @pytest.mark.parametrize(("name", "kwargs"), [("paper", {}), ("wire", {"wire": True}),
                                               ("realistic", {"plant": "realistic"})])
 def test_the_paper_sweep_equals_its_recording(name: str, kwargs: dict) -> None:
-    """Every figure of the sweep is the one recorded before the architecture change, to the last bit."""
+    """Every figure of the sweep is the one recorded before the architecture change, within ``RECORDING_REL`` (what
+    another CPU and other library releases make of the same arithmetic); what is exact by construction (the
+    horizon, whether a run diverged) is compared exactly."""
     recording = json.loads((DATA / f"sweep_{name}.json").read_text())
     params = plant_params(kwargs.get("plant", "paper"))
     result = report.sweep(["tde-ismc", "smc"], list("abcd"), params, sim_settings(params),
                           wire=kwargs.get("wire", False))
-    for got, want in zip(report.result_rows(result.records), recording["results"], strict=True):
+    rows = report.result_rows(result.records)
+    assert len(rows) == len(recording["results"]) == 8
+    for got, want in zip(rows, recording["results"], strict=True):
+        assert (got["reference"], got["law"]) == (want["reference"], want["law"])
         # the recording scored the measured yaw, with the true yaw's RMSE beside it
-        assert got["rmse_measured"] == want["rmse"] and got["itae_measured"] == want["itae"]
-        assert got["rmse"] == want["rmse_true"]
-        for key in ("control_tv", "saturated_share", "horizon_s", "diverged"):
-            assert got[key] == want[key], key
+        assert got["rmse_measured"] == pytest.approx(want["rmse"], rel=RECORDING_REL)
+        assert got["itae_measured"] == pytest.approx(want["itae"], rel=RECORDING_REL)
+        assert got["rmse"] == pytest.approx(want["rmse_true"], rel=RECORDING_REL)
+        assert got["control_tv"] == pytest.approx(want["control_tv"], rel=RECORDING_REL)
+        assert got["saturated_share"] == pytest.approx(want["saturated_share"], abs=SATURATED_SHARE_ABS)
+        assert (got["horizon_s"], got["diverged"]) == (want["horizon_s"], want["diverged"])
         if name == "paper":  # no IMU effects (quantisation, noise, delay): the true and the measured yaw are the same
             for key in ("itae", "iae", "max_abs_error"):
-                assert got[key] == want[key], key
+                assert got[key] == pytest.approx(want[key], rel=RECORDING_REL), key
+
+
+def test_the_recording_tolerance_would_see_a_real_change() -> None:
+    """The tolerance is no blanket: the smallest change a user could see in the table (a gain 0.1 % off) moves the
+    figures by far more than ``RECORDING_REL``."""
+    recording = json.loads((DATA / "sweep_paper.json").read_text())
+    params = plant_params("paper")
+    settings = sim_settings(params)
+    nudged = report.sweep(["tde-ismc"], ["c"], params, replace(settings, k_n=settings.k_n * 1.001))
+    got = report.result_rows(nudged.records)[0]
+    want = next(r for r in recording["results"] if (r["reference"], r["law"]) == ("c", "tde-ismc"))
+    assert got["rmse_measured"] != pytest.approx(want["rmse"], rel=RECORDING_REL)
 
 
 def test_literal_eq6_is_a_bounded_relay_limit_cycle_at_5_hz() -> None:
