@@ -143,8 +143,11 @@ def score(frames: Iterable[can.Message], rate_hz: float = 1000.0) -> BusReport:
 
 
 def score_log(path: Path, rate_hz: float = 1000.0) -> BusReport:
-    """Score a recorded run (candump ``.log``, ``.asc``, ``.blf``, ...); unreadable lines are skipped and reported."""
+    """Score a recorded run (candump ``.log``, ``.asc``, ``.blf``, ...); unreadable lines are skipped and reported,
+    a log with no readable frame at all is a ``ValueError`` naming the file and its first unreadable line."""
     log = CanLog(Path(path))
     report = score(log, rate_hz)
+    if (empty := log.nothing_read()) is not None:
+        raise ValueError(empty)
     report.unreadable = log.problems()
     return report

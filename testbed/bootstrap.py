@@ -7,6 +7,13 @@
                                    every ``vcan`` test on a real vcan0 (natively, or inside one virtme-ng
                                    VM boot, installing qemu, a Debian kernel, can-utils and virtme-ng),
                                    and ends with one line ``N passed, N failed, N skipped``.
+``python3 -m testbed lock``  regenerates ``constraints.txt`` from the newest releases (see below).
+
+Reproducible installs: both commands install the library versions the suite was last green with, pinned in
+``constraints.txt`` (``pip install -c constraints.txt``); ``--latest`` installs the newest releases instead, so that
+an upstream break is found on purpose. ``lock`` installs the project with every extra into a fresh venv from the
+newest releases and writes what it got (``pip freeze``) as the new ``constraints.txt``: run it, then ``test``, and
+commit the file once the suite is green with it.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ import argparse
 import re
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -31,10 +39,47 @@ def say(text: str) -> None:
     print(f"[bootstrap] {text}", file=sys.stderr, flush=True)
 
 
-def pip_install(extras: str) -> None:
-    say(f"pip install -e .[{extras}]")
-    cmd = [sys.executable, "-m", "pip", "install", "--disable-pip-version-check", "-q", "-e", f".[{extras}]"]
+CONSTRAINTS = ROOT / "constraints.txt"
+#: every extra of pyproject.toml: what the lock must cover (the demo and the test command install subsets of it)
+ALL_EXTRAS = "hil,test,vm"
+
+
+def pip_install(extras: str, latest: bool = False) -> None:
+    """``pip install -e .[extras]`` with the pinned versions of ``constraints.txt``, or the newest (``latest``)."""
+    pins = ["--upgrade", "--upgrade-strategy", "eager"] if latest else ["-c", str(CONSTRAINTS)]
+    say(f"pip install -e .[{extras}] " + ("(newest releases)" if latest else f"(pinned by {CONSTRAINTS.name})"))
+    cmd = [sys.executable, "-m", "pip", "install", "--disable-pip-version-check", "-q", *pins, "-e", f".[{extras}]"]
     subprocess.run(cmd, cwd=ROOT, check=True)
+
+
+def lock_text(freeze: str, python: str) -> str:
+    """``constraints.txt`` from a ``pip freeze`` of a fresh venv: a header saying where it came from, then the pins
+    (the project itself left out: it is what is being installed)."""
+    pins = sorted((line for line in freeze.splitlines()
+                   if "==" in line and not line.lower().startswith(("duav==", "-e "))), key=str.lower)
+    header = ["# The library versions the test suite was last green with; `python3 -m testbed demo|test` install",
+              "# exactly these (`--latest`: the newest releases instead).",
+              "# Regenerate: python3 -m testbed lock   (then python3 -m testbed test, and commit this file)",
+              f"# Locked with {python}."]
+    return "\n".join([*header, *pins]) + "\n"
+
+
+def lock(args: argparse.Namespace) -> int:
+    """Install ``.[ALL_EXTRAS]`` from the newest releases into a fresh venv and write its freeze as the lock."""
+    with tempfile.TemporaryDirectory(prefix="duav-lock-") as tmp:
+        venv = Path(tmp) / "venv"
+        say(f"a fresh venv in {venv}, then pip install .[{ALL_EXTRAS}] (newest releases)")
+        subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+        pip = [str(venv / "bin" / "python"), "-m", "pip", "--disable-pip-version-check"]
+        subprocess.run([*pip, "install", "-q", f".[{ALL_EXTRAS}]"], cwd=ROOT, check=True)
+        freeze = subprocess.run([*pip, "freeze", "--all", "--exclude", "pip", "--exclude", "setuptools"],
+                                capture_output=True, text=True, check=True).stdout
+        python = subprocess.run([str(venv / "bin" / "python"), "-V"], capture_output=True, text=True,
+                                check=True).stdout.strip()
+    CONSTRAINTS.write_text(lock_text(freeze, python))
+    say(f"wrote {CONSTRAINTS} ({sum(1 for line in CONSTRAINTS.read_text().splitlines() if '==' in line)} pins); "
+        "now run python3 -m testbed test and commit it once green")
+    return 0
 
 
 def tally(line: str) -> dict[str, int] | None:
@@ -65,7 +110,7 @@ def run_pytest(argv: list[str], seen: dict[str, float] | None = None) -> tuple[i
 def test(args: argparse.Namespace) -> int:
     phases: dict[str, float] = {}
     t0 = time.monotonic()
-    pip_install("test,vm")
+    pip_install("test,vm", args.latest)
     phases["install_s"] = time.monotonic() - t0
     totals: dict[str, int] = {}
     t0 = time.monotonic()
@@ -103,7 +148,7 @@ def phase_line(phases: dict[str, float]) -> str:
 
 
 def demo(args: argparse.Namespace) -> int:
-    pip_install("test")
+    pip_install("test", args.latest)
     sys.path.insert(0, str(ROOT))
     from testbed.vcan_runner import ensure_vcan_native
 
@@ -133,6 +178,11 @@ def main(argv: list[str] | None = None) -> int:
     d = sub.add_parser("demo", help="install and run the HIL demo")
     d.add_argument("--reference", default="c", choices=("a", "b", "c", "d"), help="reference (default: c)")
     d.set_defaults(func=demo)
+    for p in (t, d):
+        p.add_argument("--latest", action="store_true", help="install the newest releases instead of the versions "
+                       f"pinned in {CONSTRAINTS.name} (to find an upstream break on purpose)")
+    lk = sub.add_parser("lock", help=f"regenerate {CONSTRAINTS.name} from the newest releases (a fresh venv)")
+    lk.set_defaults(func=lock)
     args = parser.parse_args(argv)
     return args.func(args)
 

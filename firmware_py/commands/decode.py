@@ -24,6 +24,9 @@ def _do_decode(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"duav decode: error: {exc}", file=sys.stderr)
         return 2
+    if (empty := log.nothing_read()) is not None:
+        print(f"duav decode: error: {empty}", file=sys.stderr)
+        return 2
     sys.stdout.write(format_rows(rows))
     if log.problems():
         print(f"duav decode: {log.problems()}", file=sys.stderr)

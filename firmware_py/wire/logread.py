@@ -26,6 +26,7 @@ class CanLog:
     path: Path
     skipped: list[tuple[int, str]] = field(default_factory=list)  # (line number, why), candump logs
     broken_off: str | None = None  # why reading stopped early (formats read whole)
+    frames_read: int = 0  # frames yielded so far
 
     def __post_init__(self) -> None:
         self.path = Path(self.path)
@@ -47,6 +48,7 @@ class CanLog:
             with reader:
                 for frame in reader:
                     count += 1
+                    self.frames_read += 1
                     yield frame
         except Exception as exc:
             self.broken_off = f"after {count} frames: {type(exc).__name__}: {exc}"
@@ -62,9 +64,23 @@ class CanLog:
                 if not line.strip():
                     continue
                 try:
-                    yield from can.CanutilsLogReader(io.StringIO(line))
+                    for frame in can.CanutilsLogReader(io.StringIO(line)):
+                        self.frames_read += 1
+                        yield frame
                 except Exception as exc:
                     self.skipped.append((number, f"{type(exc).__name__}: {exc}"))
+
+    def nothing_read(self) -> str | None:
+        """After iterating: why not one frame could be read (naming the file and the first unreadable line), or
+        None when there was at least one. A report of no frames is no report."""
+        if self.frames_read:
+            return None
+        if self.skipped:
+            number, why = self.skipped[0]
+            return f"{self.path}: no readable CAN frame (line {number}: {why})"
+        if self.broken_off:
+            return f"{self.path}: no readable CAN frame (reading stopped {self.broken_off})"
+        return f"{self.path}: no CAN frame in it (the file is empty)"
 
     def problems(self) -> str:
         """One line on what was skipped, or '' when everything was read."""

@@ -46,3 +46,31 @@ def test_phase_line() -> None:
     assert phase_line({"install_s": 12.2, "host_tests_s": 80.4, "vm_boot_s": 20.0, "vcan_phase_s": 250.0}) == (
         "phases: install 12 s, host tests 80 s, VM boot 20 s, vcan tests 230 s")
     assert "VM boot - (vcan0 native)" in phase_line({"vcan_phase_s": 100.0})
+
+
+def test_the_lock_pins_every_dependency_of_the_project() -> None:
+    """constraints.txt names an exact version for each library pyproject.toml asks for, in the base install and in
+    every extra, so that the README's commands install what the suite was last green with."""
+    import re as _re
+    import tomllib
+
+    from testbed.bootstrap import ALL_EXTRAS, CONSTRAINTS
+
+    project = tomllib.loads((CONSTRAINTS.parent / "pyproject.toml").read_text())["project"]
+    extras = project["optional-dependencies"]
+    assert set(ALL_EXTRAS.split(",")) == set(extras)
+    wanted = [*project["dependencies"], *(d for ds in extras.values() for d in ds)]
+    names = {_re.split(r"[<>=!~\[ ;]", d, maxsplit=1)[0].lower().replace("_", "-") for d in wanted} - {"duav"}
+    pins = {line.split("==")[0].lower().replace("_", "-"): line.split("==")[1]
+            for line in CONSTRAINTS.read_text().splitlines() if "==" in line and not line.startswith("#")}
+    assert names <= set(pins), names - set(pins)
+    assert all(_re.fullmatch(r"[\w.+!-]+", v) for v in pins.values())
+
+
+def test_lock_text_keeps_the_pins_and_leaves_the_project_out() -> None:
+    from testbed.bootstrap import lock_text
+
+    text = lock_text("numpy==2.4.6\nduav==0.1.0\nScipy==1.17.1\n-e git+x#egg=duav\ncantools==45.1.0\n", "Python 3.11.7")
+    pins = [line for line in text.splitlines() if not line.startswith("#")]
+    assert pins == ["cantools==45.1.0", "numpy==2.4.6", "Scipy==1.17.1"]
+    assert "python3 -m testbed lock" in text and "Python 3.11.7" in text

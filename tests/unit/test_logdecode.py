@@ -161,3 +161,17 @@ def test_garbage_blf_is_a_one_line_error(tmp_path: Path, capsys: pytest.CaptureF
         assert main([command, str(junk)]) == 2
         out, err = capsys.readouterr()
         assert out == "" and f"cannot read {junk}" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("content", [b"garbage line\n(12.0) vcan0 100#ZZZ\n", b"", b"\xff\xfe\n\n"])
+def test_a_log_with_no_readable_frame_is_an_error_naming_the_file(tmp_path: Path, content: bytes,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 18: an empty report is not a score. Two malformed lines (or nothing at all) gave "samples 0", exit 0."""
+    log = tmp_path / "nothing.log"
+    log.write_bytes(content)
+    for command in ("metrics", "decode"):
+        assert main([command, str(log)]) == 2
+        out, err = capsys.readouterr()
+        assert out == "" and len(err.strip().splitlines()) == 1 and str(log) in err
+        assert ("line 1:" in err) if content.strip() else ("empty" in err)
+
