@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import tomllib
+from collections.abc import Collection
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -27,11 +28,15 @@ from firmware_py.control.laws import (
     TdeIsmcGains,
     TdeIsmcSmooth,
 )
+from firmware_py.control.excitation import DEFAULTS as SYSID_DEFAULTS
+from firmware_py.control.excitation import NONE as SYSID_NONE
+from firmware_py.control.excitation import SIGNALS as SYSID_SIGNALS
+from firmware_py.control.excitation import Excitation
 from firmware_py.control.limits import RudderLimits
 from firmware_py.wire import dbc
 from firmware_py.wire.messages import LAW_NAMES
 
-SECTIONS = ("controller", "realtime", "limits", "gains", "smooth")
+SECTIONS = ("controller", "realtime", "limits", "model", "gains", "smooth", "sysid")
 RUDDER_SIGNAL = ("RUDDER_CMD", "RUDDER_1")  # the wire range of every rudder command
 
 
@@ -51,6 +56,7 @@ class Key:
     low: float = -math.inf
     high: float = math.inf
     low_open: bool = False  # the range excludes ``low``
+    nonzero: bool = False  # 0 is excluded (the laws divide by K)
     choices: tuple[str, ...] = ()
 
     def allowed(self) -> str:
@@ -61,7 +67,7 @@ class Key:
         if self.kind is tuple:
             return f"a list of CPU numbers in [{self.low:g}, {self.high:g}], [] for any CPU"
         bracket = "(" if self.low_open else "["
-        whole = "whole number in " if self.kind is int else ""
+        whole = "whole number in " if self.kind is int else "non-zero number in " if self.nonzero else ""
         return f"{whole}{bracket}{self.low:g}, {self.high:g}]" + (f" {self.unit}" if self.unit else "")
 
 
@@ -70,6 +76,10 @@ def _key(default: Any, section: str, doc: str, **spec: Any) -> Any:
 
 
 _RUDDER_RANGE_DEG = dbc.signal_range(*RUDDER_SIGNAL)[1]
+_SYSID_AMPLITUDE_RANGE_DEG = dbc.signal_range("SYSID_CMD", "SYSID_AMPLITUDE")[1]
+_SYSID_F_RANGE_HZ = dbc.signal_range("SYSID_CMD", "SYSID_F_END")[1]
+_SYSID_DURATION_RANGE_S = dbc.signal_range("SYSID_CMD", "SYSID_DURATION")[1]
+_MODEL_RANGE = 1000.0  # |K|, |Q|, |P| beyond this are surely a typo (the paper's are below 1)
 
 
 @dataclass(frozen=True)
@@ -113,6 +123,14 @@ class ControllerSettings:
                                    unit="deg", low=0.0, high=_RUDDER_RANGE_DEG, low_open=True)
     rudder_rate_limit_deg_s: float = _key(400.0, "limits", "rudder slew-rate limit (\"inf\": none)", unit="deg/s",
                                           low=0.0, high=math.inf, low_open=True)
+    # the nominal model of eq. (1) the laws use (paper §4.1; `duav identify --write-config` sets it from a log)
+    k_deg_s2_per_deg: float = _key(NominalModel().k, "model", "K of eq. (1): yaw acceleration of one component per "
+                                   "deg of its rudder (all four alike: psi'' = 4 K delta + Q psi' + P psi)",
+                                   unit="1/s²", low=-_MODEL_RANGE, high=_MODEL_RANGE, nonzero=True)
+    q_per_s: float = _key(NominalModel().q, "model", "Q of eq. (1): yaw-rate damping", unit="1/s",
+                          low=-_MODEL_RANGE, high=_MODEL_RANGE)
+    p_per_s2: float = _key(NominalModel().p, "model", "P of eq. (1): yaw stiffness", unit="1/s²",
+                           low=-_MODEL_RANGE, high=_MODEL_RANGE)
     k_sigma: float = _key(TdeIsmcGains().k_sigma, "gains", "TDE-ISMC switching gain K_sigma (paper: 0.81 rad/s²)",
                           unit="deg/s²", low=0.0, high=1e6)
     k_i: float = _key(TdeIsmcGains().k_i, "gains", "TDE-ISMC integral gain K_i", unit="1/s²", low=0.0, high=1e6)
@@ -141,6 +159,26 @@ class ControllerSettings:
     rho_margin: float = _key(SmoothDesign().rho_margin, "smooth", "|K| r_delta / rho: margin of the reaching law "
                              "against the rudder slew it can count on", low=1.0, high=100.0)
 
+    # system identification (SYSID_CMD): the cap of every excitation, and one the controller starts itself
+    sysid_max_amplitude_deg: float = _key(SYSID_DEFAULTS["amplitude_deg"], "sysid", "largest excitation amplitude "
+                                          "added to the rudder command; a larger request (SYSID_AMPLITUDE) is capped "
+                                          "here", unit="deg", low=0.0, high=_SYSID_AMPLITUDE_RANGE_DEG, low_open=True)
+    sysid_signal: str = _key(SYSID_NONE, "sysid", "an excitation the controller starts itself, once, after "
+                             "sysid_start_s of TRACKING (none: only SYSID_CMD starts one)",
+                             choices=(SYSID_NONE, *SYSID_SIGNALS))
+    sysid_amplitude_deg: float = _key(SYSID_DEFAULTS["amplitude_deg"], "sysid", "its amplitude (peak, at most "
+                                      "sysid_max_amplitude_deg)", unit="deg", low=0.0,
+                                      high=_SYSID_AMPLITUDE_RANGE_DEG, low_open=True)
+    sysid_f_start_hz: float = _key(SYSID_DEFAULTS["f_start_hz"], "sysid", "its lowest frequency (chirp start, "
+                                   "multisine's lowest line, PRBS period)", unit="Hz", low=0.0, high=_SYSID_F_RANGE_HZ,
+                                   low_open=True)
+    sysid_f_end_hz: float = _key(SYSID_DEFAULTS["f_end_hz"], "sysid", "its highest frequency (chirp end, PRBS clock; "
+                                 "at most half of rate_hz)", unit="Hz", low=0.0, high=_SYSID_F_RANGE_HZ, low_open=True)
+    sysid_duration_s: float = _key(SYSID_DEFAULTS["duration_s"], "sysid", "its duration", unit="s", low=0.0,
+                                   high=_SYSID_DURATION_RANGE_S, low_open=True)
+    sysid_start_s: float = _key(SYSID_DEFAULTS["start_s"], "sysid", "seconds of TRACKING before it starts", unit="s",
+                                low=0.0, high=1e6)
+
     @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
@@ -151,9 +189,22 @@ class ControllerSettings:
                             min(self.rudder_limit_deg, _RUDDER_RANGE_DEG), self.yaw_noise_deg,
                             self.yaw_rate_noise_deg_s, self.lag_inversion, self.separation, self.rho_margin)
 
-    def make_law(self, law: str, dt_s: float | None = None, model: NominalModel = NominalModel()) -> ControlLaw:
-        """A fresh law ``law`` (a CLI name) with these gains; one channel on floats (or arrays, by its inputs)."""
+    def nominal_model(self) -> NominalModel:
+        """The controller's model of eq. (1) (the ``[model]`` keys; c = 0.25, C_psi = 1: the project's reading)."""
+        return NominalModel(self.k_deg_s2_per_deg, self.q_per_s, self.p_per_s2)
+
+    def sysid_excitation(self) -> Excitation | None:
+        """The excitation the controller starts itself (``[sysid]``), or None."""
+        if self.sysid_signal == SYSID_NONE:
+            return None
+        return Excitation(self.sysid_signal, self.sysid_amplitude_deg, self.sysid_f_start_hz, self.sysid_f_end_hz,
+                          self.sysid_duration_s)
+
+    def make_law(self, law: str, dt_s: float | None = None, model: NominalModel | None = None) -> ControlLaw:
+        """A fresh law ``law`` (a CLI name) with these gains and this model (default: the ``[model]`` keys); one
+        channel on floats (or arrays, by its inputs)."""
         dt = self.period_s if dt_s is None else dt_s
+        model = self.nominal_model() if model is None else model
         if law == "tde-ismc":
             return TdeIsmc(model, TdeIsmcGains(self.k_sigma, self.k_i, self.k_n), dt, self.tde_filter_s)
         if law == "smc":
@@ -209,7 +260,7 @@ def check(name: str, value: Any) -> Any:
     if key.kind is int and not float(value).is_integer():
         raise ConfigError(f"{where}: must be a whole number, allowed {key.allowed()}")
     above_low = value > key.low if key.low_open else value >= key.low
-    if math.isnan(value) or not above_low or value > key.high:
+    if math.isnan(value) or not above_low or value > key.high or (key.nonzero and value == 0):
         raise ConfigError(f"{where}: allowed range is {key.allowed()}")
     return int(value) if key.kind is int else float(value)
 
@@ -255,6 +306,18 @@ def build(file: Path | None = None, **overrides: Any) -> ControllerSettings:
         raise ConfigError(f"[controller] feedback_timeout_ms = {settings.feedback_timeout_ms:g} is shorter than one "
                           f"period at rate_hz = {settings.rate_hz:g} ({1000 / settings.rate_hz:g} ms): every tick "
                           "would time out; allowed range is [one period, 60000] ms")
+    if settings.sysid_signal != SYSID_NONE:
+        if settings.sysid_amplitude_deg > settings.sysid_max_amplitude_deg:
+            raise ConfigError(f"[sysid] sysid_amplitude_deg = {settings.sysid_amplitude_deg:g} is above "
+                              f"sysid_max_amplitude_deg = {settings.sysid_max_amplitude_deg:g}: allowed range is "
+                              f"(0, {settings.sysid_max_amplitude_deg:g}] deg")
+        if settings.sysid_f_start_hz > settings.sysid_f_end_hz:
+            raise ConfigError(f"[sysid] sysid_f_start_hz = {settings.sysid_f_start_hz:g} is above sysid_f_end_hz = "
+                              f"{settings.sysid_f_end_hz:g}: allowed range is (0, sysid_f_end_hz] Hz")
+        if settings.sysid_f_end_hz > settings.rate_hz / 2:
+            raise ConfigError(f"[sysid] sysid_f_end_hz = {settings.sysid_f_end_hz:g} is above half of rate_hz = "
+                              f"{settings.rate_hz:g} (the highest frequency a {settings.rate_hz:g} Hz command "
+                              f"carries): allowed range is (0, {min(settings.rate_hz / 2, _SYSID_F_RANGE_HZ):g}] Hz")
     return settings
 
 
@@ -265,7 +328,7 @@ def describe(settings: ControllerSettings) -> str:
     for key in KEYS.values():
         value = getattr(settings, key.name)
         lines.append(f"[{key.section}] {key.name} = {value!r}" + (f" {key.unit}" if key.unit else ""))
-    derived = settings.smooth_design().parameters(NominalModel().k)
+    derived = settings.smooth_design().parameters(settings.k_deg_s2_per_deg)
     lines.append("smooth laws, derived: " + ", ".join(f"{k} = {v:.6g}" for k, v in derived.items()))
     return "\n".join(lines)
 
@@ -294,17 +357,24 @@ def _toml_value(value: Any) -> str:
     raise TypeError(f"no TOML form for {value!r}")
 
 
-def render_toml(settings: ControllerSettings | None = None) -> str:
-    """The commented example configuration: every key with its meaning, unit, range and default."""
+def render_toml(settings: ControllerSettings | None = None, given: Collection[str] = (),
+                header: str = _TOML_HEADER) -> str:
+    """The commented example configuration: every key with its meaning, unit, range and default; the keys in
+    ``given`` are set (uncommented) to their value in ``settings``, the others stay commented at their default."""
     settings = settings or ControllerSettings()
-    out = [_TOML_HEADER]
+    defaults = ControllerSettings()
+    unknown = sorted(set(given) - set(KEYS))
+    if unknown:
+        raise ValueError(f"unknown configuration keys {', '.join(unknown)}")
+    out = [header]
     for section in SECTIONS:
         out.append(f"\n[{section}]")
         for key in (k for k in KEYS.values() if k.section == section):
-            default = _toml_value(getattr(settings, key.name))
+            default = _toml_value(getattr(defaults if key.name in given else settings, key.name))
             out.append(f"# {key.doc}")
             out.append(f"# allowed: {key.allowed()}; default: {default}")
-            out.append(f"# {key.name} = {default}")
+            out.append(f"{key.name} = {_toml_value(getattr(settings, key.name))}" if key.name in given
+                       else f"# {key.name} = {default}")
             out.append("")
         out.pop()
     return "\n".join(out) + "\n"

@@ -24,6 +24,18 @@ recovery and ARM -> TRACK. The four rudders are commanded alike (the law's four 
 parameters), so one channel's command is sent on all four. Setpoint loss (no ``YAW_SETPOINT`` for
 ``setpoint_timeout_ms``) holds the last commanded yaw. A ``CTRL_CMD`` reference other than SETPOINT makes the
 controller generate the reference itself (time from entry into TRACKING).
+
+System identification (``SYSID_CMD``, contract 1.2): while TRACKING, a known excitation
+(``firmware_py.control.excitation``) is added to the law's raw command *before* the limits, so the deflection,
+slew and wire limits hold as on every command, and the law is handed the command actually sent (its TDE and
+anti-windup see the excitation as what it is: part of the rudder command). A ``SYSID_CMD`` with a request id other
+than the one last taken and a signal other than NONE starts one (a new one replaces a running one); the same id
+again changes nothing (the frame is cyclic); NONE stops it. It starts only in TRACKING without an active fault;
+an active fault, leaving TRACKING (DISARM, ARM, FAILSAFE) or its duration ends it in that tick. Its amplitude is
+capped at ``sysid_max_amplitude_deg``; a request the controller cannot run (a frequency above half the rate, a zero
+amplitude or duration, start above end) is refused and counted (``sysid_refused``). The ``[sysid]`` keys may name
+an excitation the controller starts itself, once per run, after ``sysid_start_s`` of TRACKING.
+``CTRL_STATUS.SYSID_ACTIVE`` is set while one runs (and by a status that follows a tick with one).
 """
 
 from __future__ import annotations
@@ -33,6 +45,7 @@ import math
 from dataclasses import dataclass, field
 
 from firmware_py.config import ControllerSettings
+from firmware_py.control.excitation import Excitation
 from firmware_py.control.laws import ControlLaw
 from firmware_py.control.limits import limit_rudder
 from firmware_py.control.references import YawReference, evaluate, get_reference
@@ -48,6 +61,8 @@ from firmware_py.wire.messages import (
     ModeReq,
     Reference,
     RudderCmd,
+    SysidCmd,
+    SysidSignal,
     YawFeedback,
     YawSetpoint,
     law_by_name,
@@ -138,6 +153,16 @@ class ControllerCore:
         self.states_seen: collections.deque[CtrlState] = collections.deque([self.state], maxlen=STATES_KEPT)
         self.transitions: list[tuple[CtrlState, CtrlState]] = []  # since the node last took them (for its log)
         self.transition_count = 0
+        # system identification: the running excitation, its start, the newest SYSID_CMD (taken by the next tick)
+        self.sysid: Excitation | None = None
+        self.sysid_start_s = 0.0
+        self.sysid_request: SysidCmd | None = None
+        self.sysid_request_id: int | None = None  # the request id last taken (a repeat of it changes nothing)
+        self.sysid_refused = 0
+        self.sysid_events: list[str] = []  # what started and ended an excitation, since the node last took them
+        self._sysid_own = settings.sysid_excitation()  # the configured one, started once after sysid_start_s
+        self._sysid_latched = False  # an excitation ran since the last CTRL_STATUS
+        self._sysid_pending = self._sysid_own is not None  # the tick looks at sysid only when something is due
 
     # -- inputs ---------------------------------------------------------------------------------------------
     def on_frame(self, result: Accepted | Rejected, now_s: float) -> YawFeedback | None:
@@ -163,6 +188,9 @@ class ControllerCore:
             return msg
         if isinstance(msg, YawSetpoint):
             self.setpoint, self.setpoint_s = msg, now_s
+        elif isinstance(msg, SysidCmd):
+            self.sysid_request = msg
+            self._sysid_pending = True
         elif isinstance(msg, CtrlCmd):
             self.mode_req, self.reference = msg.mode_req, msg.reference
             if msg.law != self.law_id:  # a fresh law; its first command is rate limited against the last sent
@@ -260,16 +288,71 @@ class ControllerCore:
             self.hold_yaw_deg = sp.yaw_ref_deg if sp is not None else self.feedback.yaw_deg  # type: ignore[union-attr]
         return self.hold_yaw_deg, 0.0, 0.0
 
+    # -- system identification -------------------------------------------------------------------------------
+    def _sysid_begin(self, excitation: Excitation, now_s: float, why: str) -> None:
+        self.sysid, self.sysid_start_s = excitation, now_s
+        self.sysid_events.append(f"sysid {excitation.signal} started ({why}): {excitation.amplitude_deg:g} deg, "
+                                 f"{excitation.f_start_hz:g}..{excitation.f_end_hz:g} Hz, {excitation.duration_s:g} s")
+
+    def _sysid_end(self, why: str) -> None:
+        if self.sysid is not None:
+            self.sysid_events.append(f"sysid {self.sysid.signal} ended: {why}")
+        self.sysid = None
+
+    def _sysid_take(self, req: SysidCmd, tracking: bool, now_s: float) -> None:
+        """A ``SYSID_CMD`` frame, in a tick (see the module docstring for the rules)."""
+        if req.signal is SysidSignal.NONE:
+            self._sysid_end("SYSID_CMD NONE")
+            return
+        if not tracking or req.request_id == self.sysid_request_id:
+            return
+        self.sysid_request_id = req.request_id
+        try:
+            if req.f_end_hz > 0.5 / self.dt_s:
+                raise ValueError(f"f_end {req.f_end_hz:g} Hz above half the rate")
+            excitation = Excitation(req.signal.name.lower(), min(req.amplitude_deg,
+                                                                 self.settings.sysid_max_amplitude_deg),
+                                    req.f_start_hz, req.f_end_hz, req.duration_s)
+        except ValueError as exc:
+            self.sysid_refused += 1
+            self.sysid_events.append(f"sysid request {req.request_id} refused: {exc}")
+            return
+        self._sysid_end(f"replaced by request {req.request_id}")
+        self._sysid_begin(excitation, now_s, f"SYSID_CMD request {req.request_id}")
+
+    def _sysid_update(self, now_s: float) -> None:
+        """Start, stop or end the excitation of this tick (after the state machine, before the law)."""
+        tracking = self.state is CtrlState.TRACKING and not self.faults
+        if self.sysid is not None:
+            if not tracking:
+                self._sysid_end(f"state {self.state.name}" + (" with an active fault" if self.faults else ""))
+            elif now_s - self.sysid_start_s >= self.sysid.duration_s:
+                self._sysid_end("its duration")
+        req, self.sysid_request = self.sysid_request, None
+        if req is not None:
+            self._sysid_take(req, tracking, now_s)
+        own = self._sysid_own
+        if own is not None and tracking and now_s - self.tracking_since_s >= self.settings.sysid_start_s:
+            self._sysid_own = None  # once per run
+            if self.sysid is None:
+                self._sysid_begin(own, now_s, f"[sysid] after {self.settings.sysid_start_s:g} s of TRACKING")
+        self._sysid_pending = self.sysid is not None or self._sysid_own is not None
+
     def tick(self, now_s: float) -> TickReport:
         """One control step at time ``now_s`` [s]; returns the messages to send, in order."""
         self.faults = self._active_faults(now_s)
         self._transition(now_s)
+        if self._sysid_pending:
+            self._sysid_update(now_s)
         rudder, saturated = 0.0, False
         if self.state is CtrlState.TRACKING and self.feedback is not None:
             fb = self.feedback
             yaw_ref, yaw_rate_ref, yaw_acc_ref = self._reference(now_s)
             raw = self.law.step(fb.yaw_deg, fb.yaw_rate_deg_s, yaw_ref, yaw_rate_ref, yaw_acc_ref, self.last_sent_deg,
                                 self.last_saturated)
+            if self.sysid is not None:  # the excitation, before the limits: they hold as on every command
+                raw += self.sysid.value(now_s - self.sysid_start_s)
+                self._sysid_latched = True
             rudder, saturated = limit_rudder(raw, self.last_sent_deg, self.limits, self.dt_s)
             self.yaw_error_deg = yaw_ref - fb.yaw_deg
             if saturated:
@@ -281,6 +364,7 @@ class ControllerCore:
         if self.ticks % self._status_every == 0:
             sent.append(self.status())
             self._latched = 0
+            self._sysid_latched = False
             self.max_lateness_us = 0.0
         return TickReport(self.state, rudder, saturated, sent)
 
@@ -293,7 +377,7 @@ class ControllerCore:
             state=self.state,
             faults=CtrlFault(self._latched | self.faults),
             law=self.law_id,
-            sysid_active=False,
+            sysid_active=self.sysid is not None or self._sysid_latched,
             overruns=int(saturate("OVERRUNS", self.overruns)),
             max_lateness_us=int(saturate("MAX_LATENESS_US", self.max_lateness_us)),
             rejected_frames=int(saturate("REJECTED_FRAMES", sum(self.rejections.values()))),

@@ -140,6 +140,10 @@ class ControllerNode:
             self.core.transitions.clear()
             if self._ready:  # the first tick's state goes out with READY=1
                 self.notifier.status(self.status_text())
+        if self.core.sysid_events:  # an excitation started, ended or was refused (rare)
+            for event in self.core.sysid_events:
+                log.info("%s", event)
+            self.core.sysid_events.clear()
         self.supervise(self.clock())
         return report
 
