@@ -72,17 +72,20 @@ class HilRun:
     faults: list[str] = field(default_factory=list)
     log: Path | None = None
     startup_timeout_s: float = 120.0
+    sysid: str | None = None  # the flight computer's excitation request (duav plant --sysid)
+    config: Path | None = None  # the controller's configuration file (duav controller --config)
 
 
 def controller_settings(run: HilRun) -> config.ControllerSettings:
-    """The controller of a HIL run: the plant's servo limits (within the RUDDER_CMD range), its timing.
+    """The controller of a HIL run: its configuration file if any, with the plant's servo limits (within the
+    RUDDER_CMD range), the run's law, rate and timing over it.
 
     In lockstep (feedback timing) the default timeouts count simulated periods, so they stand; in real time the
     feedback timeout is at least five periods (slow rates, the emulated VM).
     """
     servo = PLANTS[run.plant]
     return config.build(
-        law=run.law, rate_hz=run.rate_hz, timing="feedback" if run.lockstep else "timer",
+        run.config, law=run.law, rate_hz=run.rate_hz, timing="feedback" if run.lockstep else "timer",
         feedback_timeout_ms=None if run.lockstep else realtime_feedback_timeout_ms(run.rate_hz),
         rudder_limit_deg=min(servo.rudder_limit_deg, dbc.signal_range("RUDDER_CMD", "RUDDER_1")[1]),
         rudder_rate_limit_deg_s=servo.rudder_rate_limit_deg_s,
@@ -95,7 +98,8 @@ def controller_argv(run: HilRun) -> list[str]:
     return [sys.executable, "-m", "duav", "controller", "--interface", run.interface, "--channel", run.channel,
             "--law", run.law, "--rate-hz", str(run.rate_hz), "--timing", s.timing, "--feedback-timeout-ms",
             str(s.feedback_timeout_ms), "--rudder-limit-deg", str(s.rudder_limit_deg), "--rudder-rate-limit-deg-s",
-            "inf" if math.isinf(s.rudder_rate_limit_deg_s) else str(s.rudder_rate_limit_deg_s)]
+            "inf" if math.isinf(s.rudder_rate_limit_deg_s) else str(s.rudder_rate_limit_deg_s),
+            *(["--config", str(run.config)] if run.config is not None else [])]
 
 
 def plant_argv(run: HilRun) -> list[str]:
@@ -108,6 +112,8 @@ def plant_argv(run: HilRun) -> list[str]:
         argv += ["--duration", str(run.duration_s)]
     for f in run.faults:
         argv += ["--fault", f]
+    if run.sysid is not None:
+        argv += ["--sysid", run.sysid]
     return argv
 
 
@@ -182,7 +188,7 @@ def run_virtual(run: HilRun, log_path: Path) -> None:
     from firmware_py.node import ControllerNode
     from firmware_py.wire.messages import law_by_name
     from hil import faults as faults_mod
-    from hil.plant_core import PlantCore
+    from hil.plant_core import PlantCore, sysid_request
     from hil.plant_node import PlantNode
 
     channel = f"duav-{os.getpid()}-{time.monotonic_ns()}"
@@ -192,9 +198,10 @@ def run_virtual(run: HilRun, log_path: Path) -> None:
     ctrl = ControllerNode(can.Bus(interface="virtual", channel=channel), controller_settings(run))
     ctrl_thread = threading.Thread(target=ctrl.run, args=(ctrl.settings.timing,), name="controller", daemon=True)
     ctrl_thread.start()
+    sysid, sysid_start_s = sysid_request(run.sysid) if run.sysid is not None else (None, 0.0)
     core = PlantCore(PLANTS[run.plant], run.reference, law_by_name(run.law), dt_s=1.0 / run.rate_hz,
                      lockstep=run.lockstep, duration_s=run.duration_s, faults=faults_mod.parse(run.faults),
-                     setpoint_every=1 if run.lockstep else 2)
+                     setpoint_every=1 if run.lockstep else 2, sysid=sysid, sysid_start_s=sysid_start_s)
     plant = PlantNode(can.Bus(interface="virtual", channel=channel), core)
     try:
         if not run.lockstep:

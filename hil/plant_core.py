@@ -8,7 +8,8 @@ Roles, all driven by simulated sample numbers k (time ``k dt``) and decoded fram
   watchdog time (``PlantParams.servo_watchdog_s``, and at least 5 samples);
 - the flight computer: ``YAW_SETPOINT`` from the reference every ``setpoint_every`` samples, ``CTRL_CMD`` at its
   DBC cycle time (ARM during the lockstep pre-roll, TRACK afterwards, DISARM at the end), ``PLANT_STATUS`` at
-  its DBC cycle time.
+  its DBC cycle time, and, with ``sysid``, the excitation request ``SYSID_CMD`` at its DBC cycle time from
+  ``sysid_start_s`` (simulated time from the start of tracking) for the excitation's duration.
 The shell (``hil.plant_node``) moves frames and decides when the next sample starts (lockstep or real time).
 """
 
@@ -19,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from firmware_py.control.excitation import Excitation
 from firmware_py.control.references import evaluate, get_reference
 from firmware_py.wire import dbc
 from firmware_py.wire.codec import Accepted, Rejected
@@ -33,6 +35,8 @@ from firmware_py.wire.messages import (
     PlantStatus,
     Reference,
     RudderCmd,
+    SysidCmd,
+    SysidSignal,
     YawFeedback,
     YawSetpoint,
 )
@@ -42,6 +46,35 @@ from hil.plant import N_RUDDERS, PlantParams, YawPlant
 VALID = FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID
 NEUTRAL = np.zeros(N_RUDDERS)
 PLANT_STEP_MODULO = int(dbc.signal_range("PLANT_STATUS", "PLANT_STEP")[1]) + 1
+MAX_SYSID_START_S = 1e7
+SYSID_REQUEST_ID = 1  # the flight computer's one request of a run (the controller starts with none taken)
+
+
+def sysid_request(text: str) -> tuple[Excitation, float]:
+    """``--sysid SIGNAL[:FIELD=VALUE,...]`` of the flight computer: the excitation it requests and when [s].
+
+    Each field must fit its ``SYSID_CMD`` signal (range of the DBC); ``ValueError`` names the field and the range.
+    """
+    from firmware_py.control.excitation import parse_spec
+
+    spec = parse_spec(text)
+    if spec["signal"] == "none":
+        raise ValueError(f"sysid {text!r}: the flight computer requests an excitation: choose chirp, multisine or prbs")
+    for name, signal in (("amplitude_deg", "SYSID_AMPLITUDE"), ("f_start_hz", "SYSID_F_START"),
+                         ("f_end_hz", "SYSID_F_END"), ("duration_s", "SYSID_DURATION")):
+        lo, hi = dbc.signal_range("SYSID_CMD", signal)
+        quantum = dbc.scale("SYSID_CMD", signal)
+        if not (max(lo, quantum) <= spec[name] <= hi):
+            raise ValueError(f"sysid {text!r}: {name} = {spec[name]:g} is outside [{max(lo, quantum):g}, {hi:g}] "
+                             f"(the range of {signal})")
+    if not 0 <= spec["start_s"] <= MAX_SYSID_START_S:
+        raise ValueError(f"sysid {text!r}: start_s = {spec['start_s']:g} is outside [0, {MAX_SYSID_START_S:g}] s")
+    try:
+        excitation = Excitation(spec["signal"], spec["amplitude_deg"], spec["f_start_hz"], spec["f_end_hz"],
+                                spec["duration_s"])
+    except ValueError as exc:  # f_start above f_end
+        raise ValueError(f"sysid {text!r}: {exc}") from None
+    return excitation, spec["start_s"]
 
 
 def _saturate(message: str, signal: str, x: float) -> float:
@@ -63,7 +96,8 @@ class PlantCore:
     """The vehicle, IMU, servos and flight computer of one run."""
 
     def __init__(self, params: PlantParams, reference: str, law: Law, *, dt_s: float = 0.001, lockstep: bool = False,
-                 duration_s: float | None = None, faults: Faults = Faults(), setpoint_every: int = 1) -> None:
+                 duration_s: float | None = None, faults: Faults = Faults(), setpoint_every: int = 1,
+                 sysid: Excitation | None = None, sysid_start_s: float = 1.0) -> None:
         self.dt_s = dt_s
         self.spec = get_reference(reference)
         self.law = law
@@ -81,6 +115,12 @@ class PlantCore:
         self.status_every = max(1, round(dbc.cycle_time_s("PLANT_STATUS") / dt_s))
         self.controller_state: CtrlState | None = None
         self.summary = PlantSummary()
+        self.sysid_cmd = None if sysid is None else SysidCmd(
+            SYSID_REQUEST_ID, SysidSignal[sysid.signal.upper()], sysid.amplitude_deg, sysid.f_start_hz, sysid.f_end_hz,
+            sysid.duration_s)
+        self.sysid_every = max(1, round(dbc.cycle_time_s("SYSID_CMD") / dt_s))
+        self.sysid_from = round(sysid_start_s / dt_s)  # the sample of the first request
+        self.sysid_until = self.sysid_from + (0 if sysid is None else round(sysid.duration_s / dt_s))
 
     # -- inputs ---------------------------------------------------------------------------------------------
     def on_frame(self, result: Accepted | Rejected, sim_s: float) -> bool:
@@ -134,6 +174,9 @@ class PlantCore:
             out.append(self.ctrl_cmd(ModeReq.TRACK))
         if k % self.status_every == 0:
             out.append(PlantStatus(round(t, 3), self.faults.active(t), self.lockstep, k % PLANT_STEP_MODULO))
+        if self.sysid_cmd is not None and self.sysid_from <= k < self.sysid_until and (
+                (k - self.sysid_from) % self.sysid_every == 0):  # the request stands for the excitation's duration
+            out.append(self.sysid_cmd)
         return out
 
     def sample(self, k: int) -> tuple[list[Message], YawFeedback | None]:

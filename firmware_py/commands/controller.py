@@ -51,6 +51,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rudder-rate-limit-deg-s", type=config_key("rudder_rate_limit_deg_s"), metavar="DEG_S",
                    help="rudder slew-rate limit [deg/s], or inf (default: 400)")
     p.add_argument("--autostart", action="store_true", help="arm and track at boot without waiting for CTRL_CMD")
+    p.add_argument("--sysid", type=sysid_spec, metavar="SIGNAL[:FIELD=VALUE,...]",
+                   help="an excitation the controller starts itself, once, after start_s of TRACKING (the [sysid] "
+                   "keys): SIGNAL chirp, multisine, prbs or none; FIELDs amplitude_deg, f_start_hz, f_end_hz, "
+                   "duration_s, start_s (defaults 5, 0.05, 5, 20, 1), e.g. chirp:amplitude_deg=5,duration_s=20")
     p.add_argument("--duration", type=number(0, MAX_DURATION_S, low_open=True, unit="s"), metavar="S",
                    help=f"stop after S seconds, at most {MAX_DURATION_S:g} (default: run until signalled)")
     p.add_argument("--config", metavar="FILE.toml", help="TOML configuration file")
@@ -59,6 +63,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--print-config", action="store_true", help="print the commented configuration file (every "
                    "key with its unit, range and default) and exit")
     p.add_argument("--verbose", action="store_true", help="debug logging")
+
+
+def sysid_spec(text: str) -> dict[str, object]:
+    """``--sysid SPEC`` as the ``[sysid]`` keys it sets (each checked against its range by ``config.build``)."""
+    from firmware_py.control.excitation import parse_spec
+
+    try:
+        spec = parse_spec(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return {f"sysid_{name}": value for name, value in spec.items()}
 
 
 def _do_controller(args: argparse.Namespace) -> int:
@@ -79,6 +94,7 @@ def _do_controller(args: argparse.Namespace) -> int:
         Path(file) if file else None,
         rate_hz=args.rate_hz, law=args.law, timing=args.task_timing, feedback_timeout_ms=args.feedback_timeout_ms,
         rudder_limit_deg=args.rudder_limit_deg, rudder_rate_limit_deg_s=args.rudder_rate_limit_deg_s,
+        **(args.sysid or {}),
     )
     if args.check_config:
         print(f"{args.check_config}: valid; the effective settings:")

@@ -8,6 +8,7 @@ import sys
 from firmware_py.argtypes import choices_or_all, number
 from firmware_py.control.references import REFERENCE_NAMES
 from firmware_py.wire.messages import LAW_NAMES
+from hil.commands.plant import sysid_arg
 from hil.plant import PLANT_NAMES
 
 HELP = "hardware-in-the-loop run: plant and controller on one bus, recorded and scored"
@@ -38,6 +39,13 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                    help="simulated seconds, at most 3600 (default: the reference's horizon)")
     p.add_argument("--fault", action="append", default=[], metavar="NAME=VALUE",
                    help="plant fault (see duav plant --help)")
+    p.add_argument("--sysid", type=sysid_arg, metavar="SIGNAL[:FIELD=VALUE,...]",
+                   help="the flight computer requests this excitation (see duav plant --help), e.g. "
+                   "chirp:amplitude_deg=5,f_start_hz=0.05,f_end_hz=5,duration_s=20; record it with --log for "
+                   "duav identify")
+    p.add_argument("--config", metavar="FILE.toml", help="the controller's configuration file (duav controller "
+                   "--config; e.g. one written by duav identify --write-config); the run's law, rate, timing and the "
+                   "plant's servo limits override it")
     p.add_argument("--log", metavar="FILE", help="keep the bus recording here, in the format of its suffix: .log "
                    "(candump -L), .asc, .blf, .csv, .trc (python-can's writers); with several laws, FILE gets each "
                    "law's name before its suffix")
@@ -57,6 +65,10 @@ def _do_hil(args: argparse.Namespace) -> int:
     from hil.orchestrate import HilRun, default_interface, run_hil
 
     faults.parse(args.fault)  # refuse bad faults before starting anything
+    if args.config:
+        from firmware_py import config
+
+        config.build(Path(args.config))  # refuse a bad configuration before starting anything
     interface = args.interface or default_interface()
     setup_logging()
     several = len(args.law) > 1
@@ -67,7 +79,8 @@ def _do_hil(args: argparse.Namespace) -> int:
             log = log.with_name(f"{log.stem}-{law}{log.suffix}")
         run = HilRun(interface=interface, channel=args.channel, reference=args.reference, law=law,
                      plant=args.plant, lockstep=args.lockstep, duration_s=args.duration, rate_hz=args.rate_hz,
-                     faults=args.fault, log=log)
+                     faults=args.fault, log=log, sysid=args.sysid,
+                     config=Path(args.config) if args.config else None)
         print(f"duav hil: {interface}{' ' + args.channel if interface == 'socketcan' else ''}, reference "
               f"{args.reference}, law {law}, plant {args.plant}, {'lockstep' if args.lockstep else 'real time'}",
               file=sys.stderr)
