@@ -107,10 +107,8 @@ def plant_params(name: str, **overrides: object) -> PlantParams:
     return replace(PLANTS[name], **overrides)  # type: ignore[arg-type]
 
 
-def channel_matrices(params: PlantParams, dt_s: float, faults: Faults = Faults()) -> tuple[Array, ...]:
-    """Continuous (A, B, C) and ZOH-discrete (Ad, Bd) of one channel; C maps the state to (yaw, yaw rate)."""
-    from scipy.linalg import expm  # the discretisation is computed once per plant: import it only here
-
+def continuous_matrices(params: PlantParams, faults: Faults = Faults()) -> tuple[Array, Array, Array]:
+    """Continuous (A, B, C) of one channel; C maps the state to (yaw, yaw rate)."""
     k = params.k_deg_s2_per_deg * faults.k_scale
     q = params.q_per_s * faults.q_scale
     p = params.p_per_s2 * faults.p_scale
@@ -128,6 +126,14 @@ def channel_matrices(params: PlantParams, dt_s: float, faults: Faults = Faults()
         b = [[0], [k], [0]]
         c = [[1, 0, 0], [0, 1, 0]]
     A, B, C = (np.asarray(m, dtype=float) for m in (a, b, c))
+    return A, B, C
+
+
+def channel_matrices(params: PlantParams, dt_s: float, faults: Faults = Faults()) -> tuple[Array, ...]:
+    """Continuous (A, B, C) and ZOH-discrete (Ad, Bd) of one channel; C maps the state to (yaw, yaw rate)."""
+    from scipy.linalg import expm  # the discretisation is computed once per plant: import it only here
+
+    A, B, C = continuous_matrices(params, faults)
     augmented = np.vstack((np.hstack((A, B)), np.zeros((1, 4))))
     E = expm(dt_s * augmented)[:3, :]  # zero-order hold: [Ad Bd] of the augmented matrix exponential
     return A, B, C, E[:, :3], E[:, 3:]

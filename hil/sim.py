@@ -82,6 +82,7 @@ class Trajectories:
     t_s: npt.NDArray[np.float64]  # (N,)
     yaw_ref_deg: npt.NDArray[np.float64]  # (N, B)
     yaw_meas_deg: npt.NDArray[np.float64]  # (N, B): what the IMU reports
+    yaw_rate_meas_deg_s: npt.NDArray[np.float64]  # (N, B): the yaw rate the IMU reports
     yaw_true_deg: npt.NDArray[np.float64]  # (N, B): the vehicle
     rudder_deg: npt.NDArray[np.float64]  # (N, B): the command sent
     saturated: npt.NDArray[np.bool_]  # (N, B): a limit changed it
@@ -104,8 +105,12 @@ def closed_loop(
     wire: bool = False,
     faults: Faults = Faults(),
     progress: Callable[[float], None] | None = None,
+    excitation_deg: npt.NDArray[np.float64] | None = None,
 ) -> Trajectories:
-    """``law`` on the batch of references ``specs`` for ``n_steps`` samples (faults may carry one value per run)."""
+    """``law`` on the batch of references ``specs`` for ``n_steps`` samples (faults may carry one value per run).
+
+    ``excitation_deg`` (shape (N,) or (N, B)) is added to the law's raw command before the limits, as the
+    controller adds a system-identification excitation (``firmware_py.controller``)."""
     N, B = n_steps, len(specs)
     limits = settings.rudder_limits()
     if wire:
@@ -117,7 +122,7 @@ def closed_loop(
     if wire:
         ref = wire_reference(ref)
     ref_yaw, ref_rate, ref_acc = ref
-    y_meas, y_true, u_hist = np.empty((N, B)), np.empty((N, B)), np.empty((N, B))
+    y_meas, y_true, u_hist, r_meas = np.empty((N, B)), np.empty((N, B)), np.empty((N, B)), np.empty((N, B))
     sat_hist = np.empty((N, B), dtype=bool)
     every = max(1, N // 20)
     sent = np.zeros(B)  # one channel's command, sent on all four rudders
@@ -126,8 +131,11 @@ def closed_loop(
         yaw, rate = plant.measurement
         for k in range(N):
             y_meas[k] = yaw
+            r_meas[k] = rate
             y_true[k] = plant.yaw_deg
             raw = ctrl.step(yaw, rate, ref_yaw[k], ref_rate[k], ref_acc[k], sent, sat)
+            if excitation_deg is not None:
+                raw = raw + excitation_deg[k]
             sent, sat = limit_rudder(raw, sent, limits, dt_s)
             u_hist[k] = sent
             sat_hist[k] = sat
@@ -136,7 +144,7 @@ def closed_loop(
                 progress(k / N)
     if progress is not None:
         progress(1.0)
-    return Trajectories(t, ref_yaw, y_meas, y_true, u_hist, sat_hist)
+    return Trajectories(t, ref_yaw, y_meas, r_meas, y_true, u_hist, sat_hist)
 
 
 def simulate(
