@@ -21,6 +21,7 @@ COMMANDS = {
     "plant": "hil.commands.plant",
     "hil": "hil.commands.hil",
     "robustness": "hil.commands.robustness",
+    "identify": "hil.commands.identify",
     "metrics": "hil.commands.metrics",
     "decode": "firmware_py.commands.decode",
     "busload": "firmware_py.commands.busload",

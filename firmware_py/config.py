@@ -16,6 +16,10 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from firmware_py.control.excitation import DEFAULTS as SYSID_DEFAULTS
+from firmware_py.control.excitation import NONE as SYSID_NONE
+from firmware_py.control.excitation import SIGNALS as SYSID_SIGNALS
+from firmware_py.control.excitation import Excitation
 from firmware_py.control.laws import (
     DEFAULT_TDE_FILTER_S,
     ControlLaw,
@@ -28,10 +32,6 @@ from firmware_py.control.laws import (
     TdeIsmcGains,
     TdeIsmcSmooth,
 )
-from firmware_py.control.excitation import DEFAULTS as SYSID_DEFAULTS
-from firmware_py.control.excitation import NONE as SYSID_NONE
-from firmware_py.control.excitation import SIGNALS as SYSID_SIGNALS
-from firmware_py.control.excitation import Excitation
 from firmware_py.control.limits import RudderLimits
 from firmware_py.wire import dbc
 from firmware_py.wire.messages import LAW_NAMES

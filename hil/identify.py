@@ -42,6 +42,7 @@ accounted for (VAF) and the NRMSE of the predicted yaw rate, and the VAF of the 
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
@@ -59,6 +60,8 @@ from firmware_py.wire.messages import (
     FeedbackStatus,
     PlantStatus,
     RudderCmd,
+    SysidCmd,
+    SysidSignal,
     YawFeedback,
 )
 from hil.plant import N_RUDDERS, PlantParams, continuous_matrices
@@ -99,6 +102,7 @@ class Record:
     window: tuple[int, int]  # the samples [i0, i1) to fit
     lockstep: bool = False
     source: str = ""  # how the window was found
+    band_hz: tuple[float, float] | None = None  # what the last SYSID_CMD in the log asked for (f_start, f_end)
 
     @property
     def n(self) -> int:
@@ -119,6 +123,7 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
     plant: list[tuple[int, float]] = []  # (index of the next feedback, SIM_TIME)
     lockstep = False
     u_now, commands = 0.0, 0
+    band: tuple[float, float] | None = None
     for frame in frames:
         res = dec.decode_can(frame)
         if not isinstance(res, Accepted):
@@ -138,6 +143,8 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
         elif isinstance(msg, PlantStatus):
             lockstep = lockstep or bool(msg.lockstep)
             plant.append((len(times), msg.sim_time_s))
+        elif isinstance(msg, SysidCmd) and msg.signal is not SysidSignal.NONE:
+            band = (msg.f_start_hz, msg.f_end_hz)
     if not times:
         raise IdentifyError(f"{name} has no YAW_FEEDBACK: the yaw the vehicle reported is needed")
     if commands == 0:
@@ -178,7 +185,7 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
     if (window[1] - window[0]) * dt < MIN_WINDOW_S or np.sum(np.isfinite(grid_yaw[window[0]:window[1]])) < MIN_SAMPLES:
         raise IdentifyError(f"{name} is too short: {source} spans {(window[1] - window[0]) * dt:.3g} s of samples, "
                             f"at least {MIN_WINDOW_S:g} s and {MIN_SAMPLES} feedback frames are needed")
-    return Record(dt, grid_u, grid_yaw, grid_rate, window, lockstep, source)
+    return Record(dt, grid_u, grid_yaw, grid_rate, window, lockstep, source, band)
 
 
 def _hold(x: Array) -> Array:
@@ -201,7 +208,7 @@ def _window(statuses: list[tuple[int, CtrlState, bool]], u: Array, n: int, dt: f
     active = np.zeros(n, dtype=bool)
     marks = [*statuses, (n, None, False)]
     state[: marks[0][0]] = None
-    for (i, s, a), (j, _, _) in zip(marks[:-1], marks[1:], strict=True):
+    for (i, s, a), (j, _, _) in itertools.pairwise(marks):
         state[i:j], active[i:j] = s, a
     if not active.any():
         raise IdentifyError(f"{name} has no excitation: no CTRL_STATUS reports SYSID_ACTIVE (request one, e.g. "
@@ -308,6 +315,7 @@ class Estimate:
     samples: int
     lockstep: bool
     source: str
+    band_hz: tuple[float, float] | None = None  # the excitation's band, when the log has its SYSID_CMD
     poorly_identified: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     series: dict[str, Any] = field(default_factory=dict, repr=False)  # for the figures; not in as_dict()
@@ -384,9 +392,10 @@ def _delayed(u: Array, i0: int, i1: int, d: int) -> Array:
     return u[np.maximum(idx, 0)]
 
 
-def _start_values(rec: Record, max_delay: int, mask: Array) -> Array:
-    """K, Q, P, T_delta, x_0 from the integral form rate = c + K int(delta) + Q psi + P int(psi): linear least
-    squares over a grid of lags and delays (on every ``START_DECIMATION``-th sample: start values only), the best."""
+def _start_values(rec: Record, max_delay: int, mask: Array) -> tuple[Array, int]:
+    """K, Q, P, T_delta, x_0 and a delay from the integral form rate = c + K int(delta) + Q psi + P int(psi): linear
+    least squares over a grid of lags and delays (on every ``START_DECIMATION``-th sample: start values only), the
+    best."""
     i0, i1 = rec.window
     dt = rec.dt_s
     yaw = _fill(rec.yaw_deg[i0:i1])
@@ -395,7 +404,7 @@ def _start_values(rec: Record, max_delay: int, mask: Array) -> Array:
     rows = mask & np.isfinite(rate)
     rows[np.arange(len(rows)) % START_DECIMATION != 0] = False
     v_all = _delayed(rec.u_deg, i0 - max_delay, i1, 0)  # the input from max_delay samples before the window
-    best: tuple[float, Array] | None = None
+    best: tuple[float, Array, int] | None = None
     for lag in LAG_GRID_S:
         delta_all = _lag_filter(v_all, float(lag), dt)
         for d in range(max_delay + 1):
@@ -404,11 +413,11 @@ def _start_values(rec: Record, max_delay: int, mask: Array) -> Array:
             coef, *_ = np.linalg.lstsq(regressors, rate[rows], rcond=None)
             cost = float(np.sum((regressors @ coef - rate[rows]) ** 2))
             if coef[1] != 0 and (best is None or cost < best[0]):
-                best = (cost, np.array([coef[1], coef[2], coef[3], lag]))
-    k, q, p, lag = best[1] if best is not None else (1.0, -1.0, -1.0, 1.0)
+                best = (cost, np.array([coef[1], coef[2], coef[3], lag]), d)
+    (k, q, p, lag), d0 = (best[1], best[2]) if best is not None else ((1.0, -1.0, -1.0, 1.0), 0)
     first = np.flatnonzero(np.isfinite(rec.yaw_deg[i0:i1]))
     j = int(first[0]) if len(first) else 0
-    return np.array([k, q, p, lag, yaw[j], np.nan_to_num(rec.yaw_rate_deg_s[i0 + j]), rec.u_deg[i0]])
+    return np.array([k, q, p, lag, yaw[j], np.nan_to_num(rec.yaw_rate_deg_s[i0 + j]), rec.u_deg[i0]]), d0
 
 
 def _fill(x: Array) -> Array:
@@ -476,14 +485,22 @@ def fit(rec: Record, max_delay: int = MAX_DELAY_SAMPLES) -> Estimate:
     held = _held_out(n, rec.dt_s)
     mask = ~held
     sigma = (_noise_guess(rec.yaw_deg[i0:i1]), _noise_guess(rec.yaw_rate_deg_s[i0:i1]))
-    start = _start_values(rec, max_delay, mask)
-    fits = {d: _fit_delay(rec, d, mask, sigma, start, COARSE_TOLERANCE) for d in range(max_delay + 1)}
-    best = min(fits, key=lambda d: fits[d].chi2(sigma))
-    # the residuals' noise as the weights: refit the best delay and its neighbours to the end (the others keep their
-    # fit, an upper bound of their criterion under the new weights)
+    start, d0 = _start_values(rec, max_delay, mask)
+    fits: dict[int, _Fit] = {}
+    best = d0
+    while True:  # from the start's delay, step towards the lower criterion until both neighbours are worse
+        for d in (best - 1, best, best + 1):
+            if 0 <= d <= max_delay and d not in fits:
+                fits[d] = _fit_delay(rec, d, mask, sigma, start, COARSE_TOLERANCE)
+        step = min(fits, key=lambda d: fits[d].chi2(sigma))
+        if step == best:
+            break
+        best = step
+    # the residuals' noise as the weights: refit the best delay to the end and its neighbours (the margin) as the
+    # search did; the others keep their fit, an upper bound of their criterion under the new weights
     sigma = tuple(max(x, 1e-12) for x in fits[best].residual_std())  # type: ignore[assignment]
     for d in sorted({max(0, best - 1), best, min(max_delay, best + 1)}):
-        fits[d] = _fit_delay(rec, d, mask, sigma, fits[d].theta)
+        fits[d] = _fit_delay(rec, d, mask, sigma, fits[d].theta, FINE_TOLERANCE if d == best else COARSE_TOLERANCE)
     chi2 = {d: f.chi2(sigma) for d, f in fits.items()}
     best = min(chi2, key=lambda d: chi2[d])
     f = fits[best]
@@ -513,7 +530,7 @@ def fit(rec: Record, max_delay: int = MAX_DELAY_SAMPLES) -> Estimate:
     stderr = dict(zip(PARAMETERS, (float(x) for x in se[:4]), strict=True))
     est = Estimate(float(theta[0]), float(theta[1]), float(theta[2]), float(theta[3]), stderr, best, chi2,
                    noise[0], noise[1], validation, (float(theta[4]), float(theta[5]), float(theta[6])),
-                   rec.dt_s, (i0 * rec.dt_s, i1 * rec.dt_s), n, rec.lockstep, rec.source)
+                   rec.dt_s, (i0 * rec.dt_s, i1 * rec.dt_s), n, rec.lockstep, rec.source, rec.band_hz)
     for name in PARAMETERS:
         if not est.stderr[name] <= POOR_RELATIVE_STDERR * abs(est.value(name)):
             est.poorly_identified.append(name)

@@ -5,11 +5,13 @@ matplotlib is imported only when a figure is drawn (it costs start-up time every
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
 from firmware_py.control.references import REFERENCES
 from hil.busmetrics import BusReport
+from hil.identify import Estimate, frequency_response
 from hil.robustness import Robustness
 from hil.sim import RunRecord
 
@@ -136,3 +138,71 @@ def rudder_comparison(runs: Sequence[tuple[str, BusReport]], out_dir: Path) -> P
         ax.grid(True)
     axes[-1, 0].set_xlabel("time [s]")
     return _save(fig, out_dir / "hil_rudders.png")
+
+
+def identify_figures(est: Estimate, out_dir: Path) -> list[Path]:
+    """``identify_output.png``: measured against predicted yaw rate and yaw over the window, the held-out blocks
+    shaded; ``identify_frequency.png``: the identified response from the rudder sum to the yaw rate beside the one
+    measured from the log (Welch: cross spectrum over input spectrum, over the window)."""
+    plt = _pyplot()
+    import numpy as np
+    from scipy.signal import csd, welch
+
+    s = est.series
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t, held = np.asarray(s["t_s"]), np.asarray(s["held_out"])
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for ax, measured, predicted, label in ((axes[0], "yaw_rate_deg_s", "yaw_rate_hat_deg_s", "yaw rate [deg/s]"),
+                                           (axes[1], "yaw_deg", "yaw_hat_deg", "yaw [deg]")):
+        ax.plot(t, s[measured], lw=0.4, label="measured (YAW_FEEDBACK)")
+        ax.plot(t, s[predicted], lw=0.8, label="predicted by the model (output error)")
+        ax.fill_between(t, 0, 1, where=held, transform=ax.get_xaxis_transform(), color="0.85", label="held out")
+        ax.set_ylabel(label)
+        ax.grid(True)
+        ax.legend(fontsize=8, loc="upper right")
+    axes[2].plot(t, s["u_deg"], lw=0.5)
+    axes[2].set_ylabel("sum of RUDDER_CMD [deg]")
+    axes[2].set_xlabel("time [s]")
+    axes[2].grid(True)
+    v = est.validation
+    axes[0].set_title(f"duav identify: K {est.k:.4g}, Q {est.q:.4g}, P {est.p:.4g}, T_delta {est.rudder_lag_s:.4g} s, "
+                      f"delay {est.delay_samples}; held-out yaw rate VAF {v['vaf_yaw_rate_pct']:.3f} %", fontsize=9)
+    written = [_save(fig, out_dir / "identify_output.png")]
+
+    u = np.asarray(s["u_deg"], dtype=float)
+    rate = np.asarray(s["yaw_rate_deg_s"], dtype=float)
+    rate = np.where(np.isfinite(rate), rate, np.interp(np.arange(len(rate)), np.flatnonzero(np.isfinite(rate)),
+                                                       rate[np.isfinite(rate)]))
+    fs = 1.0 / est.dt_s
+    nperseg = min(len(u), 1 << int(np.log2(max(16, len(u) // 2))))
+    f, puu = welch(u, fs, nperseg=nperseg)
+    _, puy = csd(u, rate, fs, nperseg=nperseg)
+    _, pyy = welch(rate, fs, nperseg=nperseg)
+
+    band = (f > 0) & (f <= min(fs / 2, 20.0))
+    f = f[band]
+    measured = puy[band] / puu[band]
+    # in closed loop the estimate holds where the excitation drives the command: in its band (the log's SYSID_CMD)
+    lo, hi = est.band_hz if est.band_hz is not None else (0.0, math.inf)
+    coherent = (f >= lo) & (f <= hi) & (np.abs(puy[band]) ** 2 / (puu[band] * pyy[band]) >= 0.5)
+    model = frequency_response(est.k, est.q, est.p, est.rudder_lag_s, est.delay_samples, est.dt_s, f)
+    phase = np.degrees(np.angle(measured * np.conj(model)))  # the measured phase against the model's
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for ax, y, ym in ((ax1, np.abs(measured), np.abs(model)),
+                      (ax2, np.degrees(np.unwrap(np.angle(model))) + phase, np.degrees(np.unwrap(np.angle(model))))):
+        ax.plot(f[coherent], y[coherent], "o", ms=3, label="measured from the log, in the excitation's band")
+        ax.plot(f[~coherent], y[~coherent], ".", ms=3, color="0.7",
+                label="measured, outside the band or coherence < 0.5")
+        ax.plot(f, ym, label="identified model")
+        ax.set_xscale("log")
+        ax.grid(True, which="both")
+    ax1.set_yscale("log")
+    ax1.set_ylabel("|yaw rate / rudder sum| [1/s]")
+    ax1.legend(fontsize=8)
+    ax2.set_ylabel("phase [deg]")
+    ax2.set_xlabel("frequency [Hz]")
+    ax1.set_title("from the sum of the rudder commands to the yaw rate (Welch: cross over input spectrum; in closed "
+                  "loop it is biased\noutside the excitation's band, where the command is mostly the controller's "
+                  "answer to the IMU noise: grey)", fontsize=8)
+    written.append(_save(fig, out_dir / "identify_frequency.png"))
+    return written
