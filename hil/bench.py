@@ -11,7 +11,9 @@ plant that sends ``YAW_SETPOINT`` and ``YAW_FEEDBACK`` before each tick (the con
 Both in thread CPU time (``time.thread_time``), the first 1000 ticks dropped as warm-up. ``parts_us`` times the
 tick's parts one by one in the same loop (``time.perf_counter``: they are a few microseconds each): decode (both
 frames), law, limits, encode, send. ``realtime`` runs the task on its own deadlines (``run_timer``, autostart, no
-plant: FAILSAFE neutral frames, the summary's lateness histogram) for the given seconds.
+plant: FAILSAFE neutral frames, the summary's lateness histogram) for the given seconds. ``sysid`` compares the tick
+with a system-identification excitation running (a chirp) against the same tick without one, two controllers
+alternating in one loop on the same frames.
 """
 
 from __future__ import annotations
@@ -140,6 +142,49 @@ def tick_cost(ticks: int = 20000, settings: config.ControllerSettings | None = N
             "parts_us": {k: float(np.median(v[WARM_UP:])) for k, v in parts.items()}}
 
 
+def sysid_cost(ticks: int = 20000, signal: str = "chirp",
+               progress: Callable[[float], None] | None = None) -> dict[str, object]:
+    """The tick with a system-identification excitation running against the same tick without one: two controllers
+    in one loop, fed the same frames, their ticks alternating in order, in thread CPU time."""
+    base = {"rudder_limit_deg": 40.95, "rudder_rate_limit_deg_s": 1e4}
+    exc = {"sysid_signal": signal, "sysid_start_s": 0.0, "sysid_duration_s": 409.5}  # runs for all the ticks
+    nodes = [ControllerNode(can.Bus(interface="virtual", channel=f"bench-sysid-{i}"), config.build(**base, **extra))
+             for i, extra in enumerate(({}, exc))]
+    plants = [can.Bus(interface="virtual", channel=f"bench-sysid-{i}") for i in range(2)]
+    encoders = [Encoder(), Encoder()]
+    for bus, e, node in zip(plants, encoders, nodes, strict=True):
+        bus.send(e.encode_can(CtrlCmd(ModeReq.TRACK, Law[node.core.law_id.name], Reference.SETPOINT)))
+    cost_us: list[list[float]] = [[], []]
+    active = [0, 0]
+    t = time.monotonic()
+    every = max(1, ticks // 20)
+    for k in range(ticks):
+        yaw = 10.0 * np.sin(k * 1e-3)
+        for bus, e in zip(plants, encoders, strict=True):
+            bus.send(e.encode_can(YawSetpoint(round(yaw, 3), 0.0, 0.0)))
+            bus.send(e.encode_can(YawFeedback(round(0.9 * yaw, 4), 0.0, VALID)))
+        t += nodes[0].settings.period_s
+        for i in ((0, 1) if k % 2 == 0 else (1, 0)):
+            c0 = time.thread_time()
+            nodes[i].drain(t)
+            nodes[i].step(t)
+            cost_us[i].append((time.thread_time() - c0) * 1e6)
+            active[i] += nodes[i].core.sysid is not None
+        for bus in plants:
+            while bus.recv(timeout=0.0) is not None:
+                pass
+        if progress is not None and k % every == 0:
+            progress(k / ticks)
+    if progress is not None:
+        progress(1.0)
+    states = [n.core.state.name for n in nodes]
+    for b in (*plants, *(n.endpoint.bus for n in nodes)):
+        b.shutdown()
+    without, with_ = _p(cost_us[0][WARM_UP:]), _p(cost_us[1][WARM_UP:])
+    return {"signal": signal, "ticks": ticks, "states": states, "ticks_with_excitation": active[1],
+            "tick_us": without, "tick_sysid_us": with_, "ratio": with_["p50"] / without["p50"]}
+
+
 def realtime(seconds: float, settings: config.ControllerSettings | None = None) -> dict[str, object]:
     """The task on its own deadlines for ``seconds``: ticks, overruns, lateness (the node's own summary)."""
     settings = settings or config.build()
@@ -155,5 +200,6 @@ def run(ticks: int, realtime_s: float, rate_hz: float = 1000.0, progress: Callab
     """The whole benchmark: ``duav bench --json`` prints this object."""
     settings = settings or config.build()
     out = tick_cost(ticks, progress=progress)
+    out["sysid"] = sysid_cost(ticks)
     out["realtime"] = realtime(realtime_s, replace(settings, rate_hz=rate_hz)) if realtime_s > 0 else None
     return out

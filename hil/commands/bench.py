@@ -16,8 +16,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         description="Measure, in one process and one loop, the controller tick (receive and decode YAW_SETPOINT "
         "and YAW_FEEDBACK, run the state machine, law and limits, encode and send RUDDER_CMD) and a bare baseline "
         "of the same I/O (python-can, cantools, autosar-e2e only), interleaved, in thread CPU time; the parts of "
-        "the tick; then the task on its own deadlines for --realtime-s seconds. A benchmark, not a test: the "
-        "figures depend on the machine and its load.")
+        "the tick; the tick with a system-identification excitation running against the same tick without one; then "
+        "the task on its own deadlines for --realtime-s seconds. A benchmark, not a test: the figures depend on the "
+        "machine and its load.")
     p.add_argument("--ticks", type=number(2000, 10_000_000, integer=True), default=20000, metavar="N",
                    help="ticks of the cost measurement, the first 1000 dropped as warm-up (default: 20000)")
     p.add_argument("--realtime-s", type=number(0, 86400, unit="s"), default=30.0, metavar="S",
@@ -60,6 +61,10 @@ def _do_bench(args: argparse.Namespace) -> int:
     print(f"  baseline  p50 {b['p50']:7.1f} us  p99 {b['p99']:7.1f} us   (the same I/O, bare libraries)")  # type: ignore
     print(f"  ratio of medians {result['ratio']:.2f}")
     print("  parts p50: " + ", ".join(f"{k} {v:.1f} us" for k, v in parts.items()))  # type: ignore[union-attr]
+    sy = result["sysid"]
+    print(f"  with a {sy['signal']} excitation running ({sy['ticks_with_excitation']} ticks; two controllers "  # type: ignore[index]
+          f"alternating): p50 {sy['tick_sysid_us']['p50']:.1f} us against {sy['tick_us']['p50']:.1f} us "  # type: ignore[index]
+          f"without, ratio {sy['ratio']:.3f}")  # type: ignore[index]
     rt = result["realtime"]
     if rt:
         lat = rt["lateness_us"]  # type: ignore[index]
