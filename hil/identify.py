@@ -137,7 +137,7 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
             times.append(frame.timestamp)
             yaws.append(msg.yaw_deg if ok else math.nan)
             rates.append(msg.yaw_rate_deg_s if ok else math.nan)
-            inputs.append(u_now)
+            inputs.append(u_now if commands else math.nan)  # NaN: before the first RUDDER_CMD
         elif isinstance(msg, CtrlStatus):
             statuses.append((len(times), msg.state, bool(msg.sysid_active)))
         elif isinstance(msg, PlantStatus):
@@ -169,19 +169,27 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
         if rate_hz is not None:
             dt = 1.0 / rate_hz
         elif len(steps) and np.median(steps) > 0:
-            dt0 = float(np.median(steps))
-            dt = (t[-1] - t[0]) / max(1, round((t[-1] - t[0]) / dt0))
+            dt = float(np.median(steps))
+            m = 200
+            while True:  # the slope of time against sample number, over growing prefixes (jitter averages out)
+                idx = np.round((t[:m] - t[0]) / dt)
+                if idx[-1] > 0:
+                    dt = float(np.polyfit(idx, t[:m], 1)[0])
+                if m >= len(t):
+                    break
+                m = min(len(t), 10 * m)
         else:
             raise IdentifyError(f"{name} is too short: its feedback timestamps give no sample time (or pass --rate-hz)")
         index = np.round((t - t[0]) / dt).astype(np.int64)
     n = int(index[-1]) + 1
     grid_u, grid_yaw, grid_rate = np.full(n, math.nan), np.full(n, math.nan), np.full(n, math.nan)
     grid_u[index], grid_yaw[index], grid_rate[index] = u, yaw, rate
+    commanded = int(np.argmax(np.isfinite(grid_u)))  # the first sample with a RUDDER_CMD before it
     grid_u = _hold(grid_u)
     sample_of = index if not lockstep else np.arange(len(u))
     status_samples = [(int(sample_of[min(i, len(sample_of) - 1)]) if i < len(sample_of) else n, s, a)
                       for i, s, a in statuses]
-    window, source = _window(status_samples, grid_u, n, dt, name)
+    window, source = _window(status_samples, grid_u, commanded, n, dt, name)
     if (window[1] - window[0]) * dt < MIN_WINDOW_S or np.sum(np.isfinite(grid_yaw[window[0]:window[1]])) < MIN_SAMPLES:
         raise IdentifyError(f"{name} is too short: {source} spans {(window[1] - window[0]) * dt:.3g} s of samples, "
                             f"at least {MIN_WINDOW_S:g} s and {MIN_SAMPLES} feedback frames are needed")
@@ -189,18 +197,17 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
 
 
 def _hold(x: Array) -> Array:
-    """NaN entries replaced by the last finite one before them (0 before the first)."""
+    """NaN entries replaced by the last finite one before them (0 before the first: the servos' neutral)."""
     idx = np.where(np.isfinite(x), np.arange(len(x)), 0)
     np.maximum.accumulate(idx, out=idx)
     out = x[idx]
     return np.where(np.isfinite(out), out, 0.0)
 
 
-def _window(statuses: list[tuple[int, CtrlState, bool]], u: Array, n: int, dt: float,
+def _window(statuses: list[tuple[int, CtrlState, bool]], u: Array, first: int, n: int, dt: float,
             name: str) -> tuple[tuple[int, int], str]:
     if not statuses:  # another controller, or an open-loop test: the whole log from the first command
-        first = int(np.argmax(u != 0)) if np.any(u != 0) else 0
-        if np.ptp(u) == 0:
+        if np.ptp(u[first:]) == 0:
             raise IdentifyError(f"{name} has no excitation: its RUDDER_CMD never changes (and no CTRL_STATUS "
                                 "reports SYSID_ACTIVE)")
         return (first, n), "the log (no CTRL_STATUS: the whole of it)"
