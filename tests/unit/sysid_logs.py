@@ -18,8 +18,8 @@ from firmware_py.wire.messages import (
     FeedbackStatus,
     Law,
     Message,
-    PlantStatus,
     PlantFault,
+    PlantStatus,
     RudderCmd,
     YawFeedback,
 )
