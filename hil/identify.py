@@ -323,6 +323,7 @@ class Estimate:
     lockstep: bool
     source: str
     band_hz: tuple[float, float] | None = None  # the excitation's band, when the log has its SYSID_CMD
+    equivalent_models: list[dict[str, float]] = field(default_factory=list)  # the others with the same response
     poorly_identified: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     series: dict[str, Any] = field(default_factory=dict, repr=False)  # for the figures; not in as_dict()
@@ -341,6 +342,7 @@ class Estimate:
             "delay_chi2_margin": margin if math.isfinite(margin) else None,
             "dt_s": self.dt_s, "window_s": list(self.window_s), "samples": self.samples, "lockstep": self.lockstep,
             "window": self.source, "poorly_identified": self.poorly_identified, "notes": self.notes,
+            "equivalent_models": self.equivalent_models,
         })
         return d
 
@@ -511,6 +513,12 @@ def fit(rec: Record, max_delay: int = MAX_DELAY_SAMPLES) -> Estimate:
     chi2 = {d: f.chi2(sigma) for d, f in fits.items()}
     best = min(chi2, key=lambda d: chi2[d])
     f = fits[best]
+    equivalent = equivalent_models(f.theta)
+    if len(equivalent) > 1 and not np.array_equal(equivalent[0], f.theta[:4]):  # the lag as the fastest pole
+        swapped = _fit_delay(rec, best, mask, sigma, np.concatenate((equivalent[0], f.theta[4:])))
+        f = fits[best] = swapped
+        chi2[best] = swapped.chi2(sigma)
+        equivalent = equivalent_models(f.theta)
     dof = sum(f.counts) - len(f.theta)
     s2 = chi2[best] / max(1, dof)
     with np.errstate(all="ignore"):
@@ -544,6 +552,12 @@ def fit(rec: Record, max_delay: int = MAX_DELAY_SAMPLES) -> Estimate:
             est.notes.append(f"{name}: its standard error is {est.stderr[name]:.3g}, more than "
                              f"{100 * POOR_RELATIVE_STDERR:g} % of its value {est.value(name):.4g}: the excitation is "
                              "too poor to identify it (excite longer, larger, or down to lower frequencies)")
+    if len(equivalent) > 1:
+        est.equivalent_models = [dict(zip(PARAMETERS, (float(x) for x in m), strict=True)) for m in equivalent]
+        others = "; ".join(", ".join(f"{n} {v:.4g}" for n, v in m.items()) for m in est.equivalent_models[1:])
+        est.notes.append("the vehicle's poles are real: the log cannot tell the rudder lag from them (exchanging the "
+                         f"lag with one gives the same response to the rudders: {others}); taken: the lag as the "
+                         "fastest of the three (the servo faster than the vehicle's yaw modes)")
     if est.delay_margin_chi2() < DELAY_MARGIN_CHI2:
         est.poorly_identified.append("delay_samples")
         est.notes.append(f"delay_samples: the runner-up delay fits within chi² {est.delay_margin_chi2():.3g} of "
@@ -553,6 +567,30 @@ def fit(rec: Record, max_delay: int = MAX_DELAY_SAMPLES) -> Estimate:
     est.series = {"t_s": (i0 + np.arange(n)) * rec.dt_s, "yaw_deg": yaw, "yaw_rate_deg_s": rate, "yaw_hat_deg": y_hat,
                   "yaw_rate_hat_deg_s": r_hat, "u_deg": v, "held_out": held}
     return est
+
+
+def equivalent_models(theta: Array) -> list[Array]:
+    """(K, Q, P, T_delta) of every model with the same response to the rudders, the lag as the fastest pole first.
+
+    The response is (K/T_delta) / ((s + 1/T_delta)(s² - Q s - P)): with complex poles of s² - Q s - P the lag is
+    the one real pole, and the model is unique (one entry). With real poles, exchanging 1/T_delta with one of them
+    and K with K T_delta'/T_delta keeps the response exactly: three models no log of RUDDER_CMD and YAW_FEEDBACK
+    tells apart. They are listed with the lag as the pole of the largest decay rate first (the servo faster than
+    the vehicle's yaw modes: the rule ``fit`` takes)."""
+    k, q, p, lag = (float(x) for x in theta[:4])
+    disc = q * q + 4.0 * p
+    if disc <= 0.0:
+        return [np.array([k, q, p, lag])]
+    root = math.sqrt(disc)
+    rates = sorted((1.0 / lag, -(q + root) / 2.0, -(q - root) / 2.0), reverse=True)  # decay rates, fastest first
+    gain = k / lag
+    out = []
+    for i, a in enumerate(rates):
+        if a <= 0.0:  # a lag decays
+            continue
+        b, c = (r for j, r in enumerate(rates) if j != i)
+        out.append(np.array([gain / a, -(b + c), -b * c, 1.0 / a]))
+    return out
 
 
 def _vaf(y: Array, y_hat: Array) -> float:
