@@ -124,6 +124,40 @@ def test_a_closed_loop_chirp_on_a_far_from_nominal_plant_meets_the_acceptance() 
     assert est.delay_samples == 2
 
 
+def test_with_real_poles_three_models_respond_alike_and_the_lag_is_taken_as_the_fastest(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """K x 0.91, Q x 1.41, P x 0.54 has real poles (0.41, 0.25 1/s) beside the lag's 0.51 1/s (T_delta 1.97 s):
+    exchanging the lag with either gives the very same response, so the fit lists the three and takes the lag as
+    the fastest pole, which is the true one here."""
+    truth = np.array([-0.4542, -0.6623, -0.1035, 1.9674])
+    models = idf.equivalent_models(truth)
+    assert len(models) == 3 and np.allclose(models[0], truth, rtol=1e-12)
+    f = np.array([0.01, 0.1, 1.0, 5.0])
+    responses = [idf.frequency_response(*m, 0, 0.001, f) for m in models]
+    assert all(np.allclose(r, responses[0], rtol=1e-12) for r in responses)
+    assert [1 / m[3] for m in models] == sorted((1 / m[3] for m in models), reverse=True)
+    assert idf.equivalent_models(np.array([-0.501, -0.46975, -0.1905, 1.0]))[0].tolist() == [-0.501, -0.46975,
+                                                                                              -0.1905, 1.0]
+    assert len(idf.equivalent_models(np.array([-0.501, -0.46975, -0.1905, 1.0]))) == 1  # complex poles: unique
+    # a fit started in the basin of another of the three comes back to the fastest-lag one
+    params = replace(plant_params("realistic", seed=8), k_deg_s2_per_deg=truth[0], q_per_s=truth[1],
+                     p_per_s2=truth[2], lag_time_constant_s=truth[3], transport_delay_samples=0,
+                     rudder_rate_limit_deg_s=math.inf)
+    dt, n = 0.005, 8000
+    plant = YawPlant(params, dt)
+    cmd = Excitation("prbs", 3.0, 0.05, 2.0, 40.0).value(np.arange(n) * dt)
+    yaw, rate = np.empty(n), np.empty(n)
+    for k in range(n):
+        yaw[k], rate[k] = (float(x) for x in plant.measurement)
+        plant.step(np.full(N_RUDDERS, cmd[k]))
+    rec = idf.record_from_trajectories(dt, cmd, yaw, rate)
+    for start in models:  # whichever of the three the search starts from (and converges to)
+        monkeypatch.setattr(idf, "_start_values", lambda *_, m=start: (np.array([*m, 0.0, 0.0, 0.0]), 0))
+        est = idf.fit(rec)
+        assert len(est.equivalent_models) == 3 and "the lag as the fastest" in est.notes[0]
+        assert np.allclose([est.k, est.q, est.p, est.rudder_lag_s], truth, rtol=0.02), start
+
+
 def test_a_poor_excitation_is_reported_for_the_parameters_it_cannot_identify() -> None:
     """A 0.02 deg PRBS in 10 s barely moves the yaw above the IMU noise: the fit says which parameters it could not
     identify and why, instead of returning them as if it could."""
