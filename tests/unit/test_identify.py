@@ -270,3 +270,17 @@ def test_the_configuration_carries_the_estimate_and_the_controller_reads_it_back
 def test_an_estimate_outside_a_keys_range_is_refused_naming_the_key() -> None:
     with pytest.raises(ConfigError, match=r"\[smooth\] rudder_lag_s = 500.0: allowed range is \[0.01, 100\] s"):
         idf.configured(_estimate(rudder_lag_s=500.0))
+
+
+def test_over_the_campaigns_plants_the_fastest_pole_is_the_lag_whenever_the_poles_are_real() -> None:
+    """The rule the fit takes for real poles holds on the acceptance's distribution (20 000 draws, seed 1)."""
+    from hil.identify_montecarlo import draw_plants
+
+    real = 0
+    for plant in draw_plants(20000, 1):
+        t = plant.truth()
+        models = idf.equivalent_models(np.array([t["k"], t["q"], t["p"], t["rudder_lag_s"]]))
+        if len(models) > 1:
+            real += 1
+            assert models[0][3] == pytest.approx(t["rudder_lag_s"], rel=1e-12)
+    assert real == 306
