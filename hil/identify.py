@@ -7,14 +7,15 @@ u = tau_1 + ... + tau_4 (4 tau when the rudders are commanded alike) and delta =
     psi'' = K delta + Q psi' + P psi,   T_delta delta' = u - delta        eq. (1), summed over the four components
 
 and the IMU reports psi and psi' ``delay_samples`` samples late, with white noise. Its exact zero-order-hold
-discretisation is the plant's own (``hil.plant.channel_matrices``: the matrix exponential of the augmented matrix).
+discretisation is the plant's own (``hil.plant.continuous_matrices``, exponentiated as ``channel_matrices`` does it:
+the matrix exponential of the augmented matrix; ``zoh``).
 
-**The sample grid** (``read_log``): one sample per ``YAW_FEEDBACK``; the input of a sample is the command in effect
-when the feedback was sent, i.e. the sum of the four rudders of the last ``RUDDER_CMD`` before it (0 before the
-first). In the model x_k = A x_(k-1) + B u_(k-d), y_k = C x_k: a command first shows in the feedback d samples
-after it is in effect, beyond the hold's one sample. On the plant node in lockstep d is the plant's transport delay
-(``PlantParams.transport_delay_samples``); in real time the plant applies the command in effect at its next sample,
-which adds one (the delay as the controller sees it, which is what the smooth laws' ``feedback_delay_samples``
+**The sample grid** (``read_log``): one sample per ``YAW_FEEDBACK``; the input of a sample is the command in effect when
+the feedback was sent, i.e. the sum of the four rudders of the last ``RUDDER_CMD`` before it by timestamp (0 before the
+first; ``time_ordered``). In the model x_k = A x_(k-1) + B u_(k-d), y_k = C x_k: a command first shows in the feedback d
+samples after it is in effect, beyond the hold's one sample. On the plant node in lockstep d is the plant's transport
+delay (``PlantParams.transport_delay_samples``); in real time the plant applies the command in effect at its next
+sample, which adds one (the delay as the controller sees it, which is what the smooth laws' ``feedback_delay_samples``
 needs). Sample times: in lockstep (``PLANT_STATUS``) the simulated time (``SIM_TIME`` against the feedback count),
 otherwise the feedback timestamps on a uniform grid (a missing feedback leaves a gap, its input held).
 
@@ -42,9 +43,10 @@ accounted for (VAF) and the NRMSE of the predicted yaw rate, and the VAF of the 
 
 from __future__ import annotations
 
+import heapq
 import itertools
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -70,6 +72,7 @@ Array = npt.NDArray[np.float64]
 MIN_WINDOW_S = 5.0  # shorter than a few time constants of the slowest mode (about 2 s) identifies nothing
 MIN_SAMPLES = 200
 MARGIN_S = 10.0  # tracking fitted before and after the excitation
+REORDER_WINDOW_S = 1.0  # frames are put in timestamp order within this window
 BLOCK_S = 1.0
 HOLD_OUT_EVERY = 5  # every 5th block of 1 s: 20 % of the window held out for validation
 MAX_DELAY_SAMPLES = 10
@@ -111,6 +114,20 @@ class Record:
 
 # --- reading a log ----------------------------------------------------------------------------------------------
 
+def time_ordered(frames: Iterable[can.Message], window_s: float = REORDER_WINDOW_S) -> Iterator[can.Message]:
+    """``frames`` in timestamp order (ties in log order), reordered within ``window_s``: a log records frames as its
+    socket received them, and on a multi-core vcan two senders' frames can reach two sockets in different orders
+    (candump once saw a YAW_FEEDBACK 48 ms after the RUDDER_CMD answering it); the timestamps are when they were
+    sent. A heap of the last ``window_s`` seconds, so a long log costs no more memory than a short one."""
+    heap: list[tuple[float, int, can.Message]] = []
+    for i, frame in enumerate(frames):
+        heapq.heappush(heap, (frame.timestamp, i, frame))
+        while heap and heap[0][0] < frame.timestamp - window_s:
+            yield heapq.heappop(heap)[2]
+    while heap:
+        yield heapq.heappop(heap)[2]
+
+
 def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: str = "the log") -> Record:
     """The sample grid and window of a recorded run (see the module docstring); ``IdentifyError`` names what the
     log lacks. ``rate_hz`` overrides the sample rate found in the log."""
@@ -124,7 +141,7 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
     lockstep = False
     u_now, commands = 0.0, 0
     band: tuple[float, float] | None = None
-    for frame in frames:
+    for frame in time_ordered(frames):
         res = dec.decode_can(frame)
         if not isinstance(res, Accepted):
             continue

@@ -284,3 +284,19 @@ def test_over_the_campaigns_plants_the_fastest_pole_is_the_lag_whenever_the_pole
             real += 1
             assert models[0][3] == pytest.approx(t["rudder_lag_s"], rel=1e-12)
     assert real == 306
+
+
+def test_frames_are_taken_in_timestamp_order_within_the_window() -> None:
+    """A socket may receive a RUDDER_CMD before the YAW_FEEDBACK it answers (two senders on a multi-core vcan):
+    the command in effect is the last one *sent* before the feedback."""
+    enc = Encoder()
+    fb = [_frame(YawFeedback(0.0, 0.0, VALID), 10.0 + 0.001 * k, enc) for k in range(3)]
+    cmd = [_frame(RudderCmd((float(k),) * 4), 10.0005 + 0.001 * k, enc) for k in range(3)]
+    log = [fb[0], cmd[0], cmd[1], fb[1], fb[2], cmd[2]]  # cmd[1] received before fb[1], which it answers
+    assert list(idf.time_ordered(log)) == [fb[0], cmd[0], fb[1], cmd[1], fb[2], cmd[2]]
+    same = [_frame(YawFeedback(0.0, 0.0, VALID), 5.0, enc), _frame(RudderCmd((1.0,) * 4), 5.0, enc)]
+    assert list(idf.time_ordered(same)) == same  # ties: the log's order
+    stream = (_frame(YawFeedback(0.0, 0.0, VALID), 0.001 * k, enc) for k in range(5000))
+    ordered = idf.time_ordered(stream, window_s=0.01)
+    first = next(ordered)
+    assert first.timestamp == 0.0 and stream.gi_frame.f_locals["k"] < 20  # it streams: 10 ms held, not the log
