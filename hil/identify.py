@@ -16,8 +16,10 @@ first; ``time_ordered``). In the model x_k = A x_(k-1) + B u_(k-d), y_k = C x_k:
 samples after it is in effect, beyond the hold's one sample. On the plant node in lockstep d is the plant's transport
 delay (``PlantParams.transport_delay_samples``); in real time the plant applies the command in effect at its next
 sample, which adds one (the delay as the controller sees it, which is what the smooth laws' ``feedback_delay_samples``
-needs). Sample times: in lockstep (``PLANT_STATUS``) the simulated time (``SIM_TIME`` against the feedback count),
-otherwise the feedback timestamps on a uniform grid (a missing feedback leaves a gap, its input held).
+needs). Sample times: in lockstep (``PLANT_STATUS``) the simulated time (``SIM_TIME`` against the feedback count); in a
+real-time run of the plant node each ``PLANT_STATUS`` names its sample (``PLANT_STEP``), and a feedback is that
+sample plus its time since the status over dt; otherwise the feedback timestamps on a uniform grid (a missing
+feedback leaves a gap, its input held).
 
 **The window**: with ``CTRL_STATUS`` in the log, the stretch of TRACKING around the first excitation
 (``SYSID_ACTIVE``), at most ``MARGIN_S`` before and after it; without ``CTRL_STATUS`` (another controller, an
@@ -55,6 +57,7 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_py.config import ControllerSettings, check
+from firmware_py.wire import dbc
 from firmware_py.wire.codec import Accepted, Decoder
 from firmware_py.wire.messages import (
     CtrlState,
@@ -106,6 +109,7 @@ class Record:
     lockstep: bool = False
     source: str = ""  # how the window was found
     band_hz: tuple[float, float] | None = None  # what the last SYSID_CMD in the log asked for (f_start, f_end)
+    clock: str = "simulated time"  # what gives each feedback its sample
 
     @property
     def n(self) -> int:
@@ -137,7 +141,7 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
     rates: list[float] = []
     inputs: list[float] = []
     statuses: list[tuple[int, CtrlState, bool]] = []  # (index of the next feedback, state, SYSID_ACTIVE)
-    plant: list[tuple[int, float]] = []  # (index of the next feedback, SIM_TIME)
+    plant: list[tuple[int, float, int, float]] = []  # (index of the next feedback, SIM_TIME, PLANT_STEP, timestamp)
     lockstep = False
     u_now, commands = 0.0, 0
     band: tuple[float, float] | None = None
@@ -159,7 +163,7 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
             statuses.append((len(times), msg.state, bool(msg.sysid_active)))
         elif isinstance(msg, PlantStatus):
             lockstep = lockstep or bool(msg.lockstep)
-            plant.append((len(times), msg.sim_time_s))
+            plant.append((len(times), msg.sim_time_s, msg.plant_step, frame.timestamp))
         elif isinstance(msg, SysidCmd) and msg.signal is not SysidSignal.NONE:
             band = (msg.f_start_hz, msg.f_end_hz)
     if not times:
@@ -170,7 +174,7 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
     u, yaw, rate = np.asarray(inputs), np.asarray(yaws), np.asarray(rates)
     if lockstep and plant:  # simulated time: the samples from the first PLANT_STATUS on (before it: the pre-roll)
         first = plant[0][0]
-        spans = [(i - first, s - plant[0][1]) for i, s in plant if i > first]
+        spans = [(i - first, s - plant[0][1]) for i, s, _, _ in plant if i > first]
         if rate_hz is not None:
             dt = 1.0 / rate_hz
         elif spans and spans[-1][0] > 0:
@@ -180,8 +184,13 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
                                 "(or pass --rate-hz)")
         u, yaw, rate = u[first:], yaw[first:], rate[first:]
         index = np.arange(len(u))
+        clock = "lockstep, simulated time"
         statuses = [(max(0, i - first), s, a) for i, s, a in statuses]
+    elif len(plant) >= 2 and rate_hz is None:  # the plant node in real time: each PLANT_STATUS names its sample
+        dt, index = _anchored(plant, t, name)
+        clock = "PLANT_STATUS samples, frame timestamps between them"
     else:  # the timestamps, on a uniform grid
+        clock = "frame timestamps"
         steps = np.diff(t)
         if rate_hz is not None:
             dt = 1.0 / rate_hz
@@ -210,7 +219,27 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
     if (window[1] - window[0]) * dt < MIN_WINDOW_S or np.sum(np.isfinite(grid_yaw[window[0]:window[1]])) < MIN_SAMPLES:
         raise IdentifyError(f"{name} is too short: {source} spans {(window[1] - window[0]) * dt:.3g} s of samples, "
                             f"at least {MIN_WINDOW_S:g} s and {MIN_SAMPLES} feedback frames are needed")
-    return Record(dt, grid_u, grid_yaw, grid_rate, window, lockstep, source, band)
+    return Record(dt, grid_u, grid_yaw, grid_rate, window, lockstep, source, band, clock)
+
+
+def _anchored(plant: list[tuple[int, float, int, float]], t: Array, name: str) -> tuple[float, npt.NDArray[np.int64]]:
+    """The sample time and each feedback's sample in a real-time log of the plant node: ``PLANT_STATUS`` of sample k
+    (its ``PLANT_STEP``, modulo 65536) goes out just before that sample's feedback, so each feedback is k plus its
+    time since the last status over dt; samples the node was late for (simulated without a feedback) are gaps."""
+    steps = np.array([p[2] for p in plant], dtype=np.int64)
+    modulo = int(dbc.signal_range("PLANT_STATUS", "PLANT_STEP")[1]) + 1
+    k = steps[0] + np.concatenate(([0], np.cumsum(np.mod(np.diff(steps), modulo))))
+    sim = np.array([p[1] for p in plant])
+    if k[-1] == k[0]:
+        raise IdentifyError(f"{name} is too short: its PLANT_STATUS frames name one sample (or pass --rate-hz)")
+    dt = float((sim[-1] - sim[0]) / (k[-1] - k[0]))
+    before = np.array([p[0] for p in plant])  # the feedback count when each status came
+    which = np.searchsorted(before, np.arange(len(t)), side="right") - 1  # the last status before each feedback
+    which = np.maximum(which, 0)
+    stamp = np.array([p[3] for p in plant])
+    index = k[which] + np.round((t - stamp[which]) / dt).astype(np.int64)
+    index = index - index.min()
+    return dt, index
 
 
 def _hold(x: Array) -> Array:
@@ -256,7 +285,7 @@ def record_from_trajectories(dt_s: float, sent_deg: Array, yaw_deg: Array, yaw_r
     the command in effect at sample k is the one sent at k - 1 (the four rudders alike)."""
     u = np.concatenate(([0.0], N_RUDDERS * np.asarray(sent_deg, dtype=float)[:-1]))
     return Record(dt_s, u, np.asarray(yaw_deg, dtype=float), np.asarray(yaw_rate_deg_s, dtype=float),
-                  (0, len(u)), True, "the simulated run")
+                  (0, len(u)), True, "the simulated run", clock="simulated time")
 
 
 # --- the model --------------------------------------------------------------------------------------------------
@@ -340,6 +369,7 @@ class Estimate:
     lockstep: bool
     source: str
     band_hz: tuple[float, float] | None = None  # the excitation's band, when the log has its SYSID_CMD
+    clock: str = "simulated time"
     equivalent_models: list[dict[str, float]] = field(default_factory=list)  # the others with the same response
     poorly_identified: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
@@ -358,6 +388,7 @@ class Estimate:
             "validation": self.validation,
             "delay_chi2_margin": margin if math.isfinite(margin) else None,
             "dt_s": self.dt_s, "window_s": list(self.window_s), "samples": self.samples, "lockstep": self.lockstep,
+            "clock": self.clock,
             "window": self.source, "poorly_identified": self.poorly_identified, "notes": self.notes,
             "equivalent_models": self.equivalent_models,
         })
@@ -377,7 +408,7 @@ class Estimate:
         v = self.validation
         lines = [
             f"window: {self.source}, {self.window_s[0]:.3f}..{self.window_s[1]:.3f} s, {self.samples} samples at "
-            f"{1 / self.dt_s:g} Hz ({'lockstep, simulated time' if self.lockstep else 'frame timestamps'})",
+            f"{1 / self.dt_s:g} Hz ({self.clock})",
             "model psi'' = K delta + Q psi' + P psi, T_delta delta' = (sum of the four rudders) - delta (eq. (1)):",
             row("k", "K", "1/s²"), row("q", "Q", "1/s"), row("p", "P", "1/s²"),
             row("rudder_lag_s", "T_delta", "s"),
@@ -562,7 +593,7 @@ def fit(rec: Record, max_delay: int = MAX_DELAY_SAMPLES) -> Estimate:
     stderr = dict(zip(PARAMETERS, (float(x) for x in se[:4]), strict=True))
     est = Estimate(float(theta[0]), float(theta[1]), float(theta[2]), float(theta[3]), stderr, best, chi2,
                    noise[0], noise[1], validation, (float(theta[4]), float(theta[5]), float(theta[6])),
-                   rec.dt_s, (i0 * rec.dt_s, i1 * rec.dt_s), n, rec.lockstep, rec.source, rec.band_hz)
+                   rec.dt_s, (i0 * rec.dt_s, i1 * rec.dt_s), n, rec.lockstep, rec.source, rec.band_hz, rec.clock)
     for name in PARAMETERS:
         if not est.stderr[name] <= POOR_RELATIVE_STDERR * abs(est.value(name)):
             est.poorly_identified.append(name)

@@ -300,3 +300,26 @@ def test_frames_are_taken_in_timestamp_order_within_the_window() -> None:
     ordered = idf.time_ordered(stream, window_s=0.01)
     first = next(ordered)
     assert first.timestamp == 0.0 and stream.gi_frame.f_locals["k"] < 20  # it streams: 10 ms held, not the log
+
+
+def test_a_real_time_plant_node_log_takes_each_sample_from_its_plant_status() -> None:
+    """Real time on the plant node: PLANT_STATUS (not lockstep) names its sample k; the feedback after it is k, the
+    next ones k + their time since it over dt, however late the frames (here up to 0.45 ms) and across the samples
+    the node was too late to send (a 3-sample stall) and across PLANT_STEP's wrap at 65536."""
+    enc = Encoder()
+    rng = np.random.default_rng(5)
+    frames, k0 = [], 65536 - 100
+    sent = [k for k in range(7000) if not 3000 <= k < 3003]
+    for k in sent:
+        t = 500.0 + k * 0.001 + rng.uniform(0, 4.5e-4)
+        if k % 20 == 0:
+            frames.append(_frame(PlantStatus(round((k0 + k) * 0.001, 3), PlantFault(0), False, (k0 + k) % 65536),
+                                 t, enc))
+        frames.append(_frame(YawFeedback(0.001 * k, 0.0, VALID), t + 1e-5, enc))
+        frames.append(_frame(RudderCmd((0.001 * (k % 1000),) * 4), t + 2e-4, enc))
+    rec = idf.read_log(frames)
+    assert not rec.lockstep and rec.clock.startswith("PLANT_STATUS") and rec.dt_s == pytest.approx(0.001, rel=1e-9)
+    assert len(rec.yaw_deg) == 7000
+    present = np.flatnonzero(np.isfinite(rec.yaw_deg))
+    assert present.tolist() == sent
+    assert np.allclose(rec.yaw_deg[present], 0.001 * np.asarray(sent))
