@@ -8,7 +8,6 @@ import sys
 from firmware_py.argtypes import choices_or_all, number
 from firmware_py.control.references import REFERENCE_NAMES
 from firmware_py.wire.messages import LAW_NAMES
-from hil.commands.plant import sysid_arg
 from hil.plant import PLANT_NAMES
 
 HELP = "hardware-in-the-loop run: plant and controller on one bus, recorded and scored"
@@ -39,7 +38,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                    help="simulated seconds, at most 3600 (default: the reference's horizon)")
     p.add_argument("--fault", action="append", default=[], metavar="NAME=VALUE",
                    help="plant fault (see duav plant --help)")
-    p.add_argument("--sysid", type=sysid_arg, metavar="SIGNAL[:FIELD=VALUE,...]",
+    p.add_argument("--sysid", metavar="SIGNAL[:FIELD=VALUE,...]",
                    help="the flight computer requests this excitation (see duav plant --help), e.g. "
                    "chirp:amplitude_deg=5,f_start_hz=0.05,f_end_hz=5,duration_s=20; record it with --log for "
                    "duav identify")
@@ -65,6 +64,10 @@ def _do_hil(args: argparse.Namespace) -> int:
     from hil.orchestrate import HilRun, default_interface, run_hil
 
     faults.parse(args.fault)  # refuse bad faults before starting anything
+    if args.sysid:
+        from hil.plant_core import sysid_request
+
+        sysid_request(args.sysid)  # and a bad excitation request
     if args.config:
         from firmware_py import config
 

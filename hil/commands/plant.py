@@ -42,23 +42,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="send YAW_SETPOINT every N samples (default: 1 in lockstep; 2 in real time, which keeps "
                    "the worst-case bus load under 40 %% at 1 kHz)")
     p.add_argument("--fault", action="append", default=[], metavar="NAME=VALUE", help="inject a fault (repeatable)")
-    p.add_argument("--sysid", type=sysid_arg, metavar="SIGNAL[:FIELD=VALUE,...]",
+    p.add_argument("--sysid", metavar="SIGNAL[:FIELD=VALUE,...]",
                    help="the flight computer requests this excitation (SYSID_CMD) from start_s s of tracking for its "
                    "duration: SIGNAL chirp, multisine or prbs; FIELDs amplitude_deg, f_start_hz, f_end_hz, duration_s, "
                    "start_s (defaults 5, 0.05, 5, 20, 1), e.g. chirp:amplitude_deg=5,f_start_hz=0.05,f_end_hz=5,"
                    "duration_s=20")
     p.add_argument("--verbose", action="store_true", help="debug logging")
-
-
-def sysid_arg(text: str) -> str:
-    """``--sysid``: checked here (a bad one is an argparse error, exit 2), handed on as typed."""
-    from hil.plant_core import sysid_request
-
-    try:
-        sysid_request(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    return text
 
 
 def _do_plant(args: argparse.Namespace) -> int:
@@ -70,8 +59,8 @@ def _do_plant(args: argparse.Namespace) -> int:
     from hil.plant_node import PlantNode
 
     fault_set = faults.parse(args.fault)
+    sysid, sysid_start_s = sysid_request(args.sysid) if args.sysid else (None, 0.0)  # ValueError: one line, exit 2
     setup_logging(args.verbose)
-    sysid, sysid_start_s = sysid_request(args.sysid) if args.sysid else (None, 0.0)
     core = PlantCore(plant_params(args.plant), args.reference, law_by_name(args.law), dt_s=1.0 / args.rate_hz,
                      lockstep=args.lockstep, duration_s=args.duration, faults=fault_set,
                      setpoint_every=args.setpoint_every or (1 if args.lockstep else 2), sysid=sysid,

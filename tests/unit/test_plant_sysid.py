@@ -55,6 +55,6 @@ def test_a_bad_sysid_flag_is_a_one_line_error_exit_2(command: str) -> None:
     out = subprocess.run([sys.executable, "-m", "duav", command, "--sysid", "chirp:amplitude_deg=20"],
                          capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert out.returncode == 2
-    assert out.stderr.strip().splitlines()[-1] == (
-        f"duav {command}: error: argument --sysid: sysid 'chirp:amplitude_deg=20': amplitude_deg = 20 is outside "
-        "[0.01, 10.23] (the range of SYSID_AMPLITUDE)")
+    assert out.stderr.strip() == (
+        f"duav {command}: error: sysid 'chirp:amplitude_deg=20': amplitude_deg = 20 is outside [0.01, 10.23] (the "
+        "range of SYSID_AMPLITUDE)")
