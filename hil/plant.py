@@ -136,7 +136,8 @@ def channel_matrices(params: PlantParams, dt_s: float, faults: Faults = Faults()
 class YawPlant:
     """The simulated vehicle. ``measurement`` is what the IMU reports now; ``step(u)`` advances one sample.
 
-    Deterministic for given params, faults and seed. Works on a batch: state shape ``(*batch_shape, 4, 3)``.
+    Deterministic for given params, faults and seed. Works on a batch: state shape ``(*batch_shape, 4, 3)``. One
+    vehicle whose four rudders are commanded alike also runs on Python floats: ``FloatVehicle``.
     """
 
     def __init__(self, params: PlantParams, dt_s: float = 0.001, batch_shape: tuple[int, ...] = (),
@@ -192,6 +193,10 @@ class YawPlant:
             u[..., f.stuck_rudder] = f.stuck_rudder_deg
         return u
 
+    def step_alike(self, rudder_cmd_deg: Array) -> tuple[Array, Array]:
+        """``step`` with the same command (shape ``batch_shape``) on all four rudders of each vehicle."""
+        return self.step(rudder_cmd_deg[..., None].repeat(N_RUDDERS, axis=-1))
+
     def step(self, rudder_cmd_deg: Array) -> tuple[Array, Array]:
         """Hold ``rudder_cmd_deg`` (shape (..., 4)) for one sample; return the new (yaw [deg], rate [deg/s])
         measurement (also kept in ``measurement``)."""
@@ -214,6 +219,120 @@ class YawPlant:
             yaw = np.asarray(quantise(yaw, p.yaw_resolution_deg))
         if p.yaw_rate_resolution_deg_s > 0:
             rate = np.asarray(quantise(rate, p.yaw_rate_resolution_deg_s))
+        m = (yaw, rate)
+        if self.delay_samples == 0:
+            return m
+        self._history.append(m)
+        if len(self._history) > self.delay_samples + 1:
+            self._history.popleft()
+        return self._history[0]
+
+
+def imu_noise(params: PlantParams, n_measurements: int, batch: int) -> tuple[list[list[float]] | None, ...]:
+    """(yaw noise, yaw-rate noise) of each vehicle of a batch of ``batch`` over its first ``n_measurements``
+    measurements, each a list per vehicle (None where the noise is off): the very numbers ``YawPlant`` with
+    ``batch_shape=(batch,)`` draws, in its order (per measurement the batch's yaw noise, then its rate noise, from
+    the generator seeded with ``params.seed``)."""
+    stds = [s for s in (params.yaw_noise_std_deg, params.yaw_rate_noise_std_deg_s) if s > 0]
+    rng = np.random.default_rng(params.seed)
+    drawn = rng.normal(0.0, np.array(stds)[:, None], (n_measurements, len(stds), batch))  # drawn in C order
+    noise = iter(drawn.transpose(1, 2, 0).tolist())  # (which noise, vehicle, measurement)
+    return tuple(next(noise) if s > 0 else None for s in (params.yaw_noise_std_deg, params.yaw_rate_noise_std_deg_s))
+
+
+class FloatVehicle:
+    """One vehicle whose four rudders are commanded alike, on Python floats: the small batches of the simulator.
+
+    The model, its discretisation (``channel_matrices``: scipy's matrix exponential, once), the servo, the IMU and
+    the transport delay are ``YawPlant``'s; only the representation differs. Four channels with the same parameters
+    that start at rest and get the same command stay equal, so one channel's state [psi*_i, psi*_i', z_i] stands
+    for all four and the yaw is still their sum, psi = sum_i psi*_i (added channel by channel, as the arrays do).
+    The IMU noise is handed in (``imu_noise``: what the batch's arrays would draw for this vehicle). A stuck rudder
+    breaks the symmetry: that vehicle runs on ``YawPlant``.
+    """
+
+    def __init__(self, params: PlantParams, dt_s: float = 0.001, faults: Faults = Faults(),
+                 noise: tuple[list[float] | None, list[float] | None] = (None, None)) -> None:
+        if not dt_s > 0:
+            raise ValueError(f"dt_s must be > 0 s, got {dt_s}")
+        if faults.stuck_rudder is not None:
+            raise ValueError("a stuck rudder makes the four channels differ: use YawPlant")
+        for std, drawn, name in zip((params.yaw_noise_std_deg, params.yaw_rate_noise_std_deg_s), noise,
+                                    ("yaw", "yaw-rate"), strict=True):
+            if (std > 0) != (drawn is not None):
+                raise ValueError(f"the {name} noise must be given exactly when its std is > 0 (imu_noise)")
+        self.params, self.faults, self.dt_s = params, faults, dt_s
+        self.delay_samples = params.transport_delay_samples + round(faults.delay_ms / 1000 / dt_s)
+        _, _, C, Ad, Bd = channel_matrices(params, dt_s, faults)
+        self._zoh = (*Ad.ravel().tolist(), *Bd[:, 0].tolist())  # Ad row by row, then Bd
+        self._c = tuple(C.ravel().tolist())
+        self._noise = noise
+        self._limit = params.rudder_limit_deg if math.isfinite(params.rudder_limit_deg) else None
+        rate = params.rudder_rate_limit_deg_s
+        self._slew = rate * dt_s if math.isfinite(rate) else None
+        # the IMU is ideal: no noise, no quantisation, no delay (what the measurement skips)
+        self._ideal = (noise == (None, None) and params.yaw_resolution_deg == 0
+                       and params.yaw_rate_resolution_deg_s == 0 and self.delay_samples == 0)
+        self.reset()
+
+    def reset(self) -> None:
+        self.x = (0.0, 0.0, 0.0)  # one channel: psi*_i [deg], psi*_i' [deg/s], z_i
+        self.applied_deg = 0.0
+        self.steps = 0
+        self._history: deque[tuple[float, float]] = deque()
+        self.measurement = self._measure()
+
+    @property
+    def yaw_deg(self) -> float:
+        """True yaw psi = sum of the four components [deg]."""
+        x0 = self.x[0]
+        return x0 + x0 + x0 + x0
+
+    @property
+    def yaw_rate_deg_s(self) -> float:
+        x1 = self.x[1]
+        return x1 + x1 + x1 + x1
+
+    def step_alike(self, rudder_cmd_deg: float) -> tuple[float, float]:
+        """Hold ``rudder_cmd_deg`` on all four rudders for one sample; return the new (yaw [deg], rate [deg/s])
+        measurement (also kept in ``measurement``)."""
+        u = rudder_cmd_deg
+        if self._limit is not None:  # the servo: deflection limit, then rate limit
+            u = min(max(u, -self._limit), self._limit)
+        if self._slew is not None:
+            u = min(max(u, self.applied_deg - self._slew), self.applied_deg + self._slew)
+        self.applied_deg = u
+        x0, x1, x2 = self.x
+        a00, a01, a02, a10, a11, a12, a20, a21, a22, b0, b1, b2 = self._zoh
+        self.x = x0, x1, x2 = (a00 * x0 + a01 * x1 + a02 * x2 + b0 * u,  # x_k+1 = Ad x_k + Bd u_k (ZOH)
+                               a10 * x0 + a11 * x1 + a12 * x2 + b1 * u,
+                               a20 * x0 + a21 * x1 + a22 * x2 + b2 * u)
+        self.steps += 1
+        if self._ideal:  # the IMU reports C x_k+1, summed over the four channels
+            c00, c01, c02, c10, c11, c12 = self._c
+            y, r = c00 * x0 + c01 * x1 + c02 * x2, c10 * x0 + c11 * x1 + c12 * x2
+            self.measurement = m = (y + y + y + y, r + r + r + r)
+        else:
+            self.measurement = m = self._measure()
+        return m
+
+    def _measure(self) -> tuple[float, float]:
+        x0, x1, x2 = self.x
+        c00, c01, c02, c10, c11, c12 = self._c
+        y, r = c00 * x0 + c01 * x1 + c02 * x2, c10 * x0 + c11 * x1 + c12 * x2  # one channel's (yaw, yaw rate)
+        yaw, rate = y + y + y + y, r + r + r + r  # summed over the four channels
+        if self._ideal:
+            return yaw, rate
+        p = self.params
+        yaw_noise, rate_noise = self._noise
+        if yaw_noise is not None:
+            yaw = yaw + yaw_noise[self.steps]
+        if rate_noise is not None:
+            rate = rate + rate_noise[self.steps]
+        if p.yaw_resolution_deg > 0:
+            yaw = quantise(yaw, p.yaw_resolution_deg)
+        if p.yaw_rate_resolution_deg_s > 0:
+            rate = quantise(rate, p.yaw_rate_resolution_deg_s)
         m = (yaw, rate)
         if self.delay_samples == 0:
             return m

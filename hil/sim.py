@@ -21,13 +21,14 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_py.config import ControllerSettings
+from firmware_py.control.laws import ControlLaw
 from firmware_py.control.limits import RudderLimits, limit_rudder
 from firmware_py.control.quantise import quantise
 from firmware_py.control.references import ReferenceSpec, evaluate, get_reference
 from firmware_py.wire import dbc
 from hil import metrics as metrics_mod
 from hil.faults import Faults
-from hil.plant import N_RUDDERS, PlantParams, YawPlant, wire_feedback
+from hil.plant import N_RUDDERS, FloatVehicle, PlantParams, YawPlant, imu_noise, wire_feedback
 
 DIVERGED_YAW_DEG = 1.0e6  # a run whose |yaw| passes this is reported as diverged
 RUDDER_SIGNAL = ("RUDDER_CMD", "RUDDER_1")
@@ -93,6 +94,42 @@ class Trajectories:
                 np.max(np.abs(np.nan_to_num(self.yaw_true_deg, nan=math.inf)), axis=0) > DIVERGED_YAW_DEG)
 
 
+# The representation is chosen by the batch: below this many vehicles Python floats, one vehicle per loop, beat
+# numpy arrays of the batch (a step of the batch costs a few dozen numpy calls of about a microsecond each, nearly
+# whatever its size); from it on, the arrays. The crossover measured is in the README ("Benchmarks").
+FLOAT_BATCH_MAX = 32
+
+
+def on_floats(batch: int, faults: Faults = Faults()) -> bool:
+    """Whether a batch of ``batch`` vehicles runs on floats: small, and no stuck rudder (the four channels alike)."""
+    return batch < FLOAT_BATCH_MAX and faults.stuck_rudder is None
+
+
+def _loop(ctrl: ControlLaw, plant: YawPlant | FloatVehicle, limits: RudderLimits, ref: tuple, sent: object,
+          sat: object, dt_s: float, progress: Callable[[int], None] | None) -> tuple[list, list, list, list]:
+    """The closed loop, written once: on floats (one vehicle, ``FloatVehicle``) or on arrays (the batch's rows,
+    ``YawPlant``). Per sample k: measurement y_k and reference r_k into the law with the command sent at k - 1; the
+    limits give the command u_k sent at k, held by the plant on all four rudders for one sample."""
+    ref_yaw, ref_rate, ref_acc = ref
+    n = len(ref_yaw)
+    y_meas, y_true, u_hist, sat_hist = [0.0] * n, [0.0] * n, [0.0] * n, [False] * n
+    every = max(1, n // 20)
+    law, hold = ctrl.step, plant.step_alike
+    yaw, rate = plant.measurement
+    for start in range(0, n, every):  # (in 20 parts, for the progress bar)
+        for k in range(start, min(start + every, n)):
+            y_meas[k] = yaw
+            y_true[k] = plant.yaw_deg
+            raw = law(yaw, rate, ref_yaw[k], ref_rate[k], ref_acc[k], sent, sat)
+            sent, sat = limit_rudder(raw, sent, limits, dt_s)
+            u_hist[k] = sent
+            sat_hist[k] = sat
+            yaw, rate = hold(sent)
+        if progress is not None:
+            progress(start)
+    return y_meas, y_true, u_hist, sat_hist
+
+
 def closed_loop(
     law: str,
     specs: Sequence[ReferenceSpec],
@@ -104,39 +141,53 @@ def closed_loop(
     wire: bool = False,
     faults: Faults = Faults(),
     progress: Callable[[float], None] | None = None,
+    floats: bool | None = None,
 ) -> Trajectories:
-    """``law`` on the batch of references ``specs`` for ``n_steps`` samples (faults may carry one value per run)."""
+    """``law`` on the batch of references ``specs`` for ``n_steps`` samples (faults may carry one value per run).
+
+    A small batch runs on Python floats, one vehicle after the other (``FloatVehicle``, the IMU noise drawn for the
+    batch as the arrays would draw it); a large one on numpy arrays of the batch (``YawPlant``): ``on_floats``
+    chooses, unless ``floats`` says which. The law (``settings.make_law``) and the limits are the same code either
+    way.
+    """
     N, B = n_steps, len(specs)
     limits = settings.rudder_limits()
     if wire:
         limits = wire_limits(limits)
-    plant = YawPlant(wire_feedback(params) if wire else params, dt_s, batch_shape=(B,), faults=faults)
-    ctrl = settings.make_law(law, dt_s)
+        params = wire_feedback(params)
     t = np.arange(N) * dt_s
     ref = tuple(np.stack(x, axis=1) for x in zip(*(evaluate(s, t) for s in specs), strict=True))
     if wire:
         ref = wire_reference(ref)
-    ref_yaw, ref_rate, ref_acc = ref
-    y_meas, y_true, u_hist = np.empty((N, B)), np.empty((N, B)), np.empty((N, B))
-    sat_hist = np.empty((N, B), dtype=bool)
-    every = max(1, N // 20)
-    sent = np.zeros(B)  # one channel's command, sent on all four rudders
-    sat = np.zeros(B, dtype=bool)
+    histories = np.empty((4, N, B))  # measured yaw, true yaw, command sent, saturated
     with np.errstate(all="ignore"):
-        yaw, rate = plant.measurement
-        for k in range(N):
-            y_meas[k] = yaw
-            y_true[k] = plant.yaw_deg
-            raw = ctrl.step(yaw, rate, ref_yaw[k], ref_rate[k], ref_acc[k], sent, sat)
-            sent, sat = limit_rudder(raw, sent, limits, dt_s)
-            u_hist[k] = sent
-            sat_hist[k] = sat
-            yaw, rate = plant.step(sent[:, None].repeat(N_RUDDERS, axis=1))
-            if progress is not None and k % every == 0:
-                progress(k / N)
+        if on_floats(B, faults) if floats is None else floats:
+            scales = np.broadcast_arrays(faults.k_scale, faults.q_scale, faults.p_scale, np.zeros(B))[:3]
+            noise = imu_noise(params, N + 1, B)
+            for b in range(B):
+                vehicle = FloatVehicle(params, dt_s, replace(faults, k_scale=float(scales[0][b]),
+                                                              q_scale=float(scales[1][b]), p_scale=float(scales[2][b])),
+                                       noise=(noise[0] and noise[0][b], noise[1] and noise[1][b]))
+
+                def part(k: int, b: int = b) -> None:
+                    if progress is not None:
+                        progress((b * N + k) / (B * N))
+                rows = _loop(settings.make_law(law, dt_s), vehicle, limits, tuple(x[:, b].tolist() for x in ref),
+                             0.0, False, dt_s, part)
+                histories[:, :, b] = rows
+        else:
+            plant = YawPlant(params, dt_s, batch_shape=(B,), faults=faults)
+
+            def whole(k: int) -> None:
+                if progress is not None:
+                    progress(k / N)
+            rows = _loop(settings.make_law(law, dt_s), plant, limits, ref, np.zeros(B), np.zeros(B, dtype=bool),
+                         dt_s, whole)
+            for h, row in zip(histories, rows, strict=True):
+                h[:] = row
     if progress is not None:
         progress(1.0)
-    return Trajectories(t, ref_yaw, y_meas, y_true, u_hist, sat_hist)
+    return Trajectories(t, ref[0], histories[0], histories[1], histories[2], histories[3].astype(bool))
 
 
 def simulate(

@@ -53,7 +53,7 @@ def sign(x: Value) -> Value:
     """Elementwise signum, 0 on the surface: ``sign(sigma)`` of eqs. (4), (6), (10)."""
     if isinstance(x, np.ndarray):
         return np.sign(x)
-    return float(x > 0) - float(x < 0)
+    return 1.0 if x > 0 else -1.0 if x < 0 else 0.0
 
 
 @dataclass(frozen=True)

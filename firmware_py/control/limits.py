@@ -43,6 +43,7 @@ class RudderLimits:
     # which limits are active, decided once (per command they are three comparisons saved)
     rate_limited: bool = field(init=False, repr=False, compare=False)
     deflection_limited: bool = field(init=False, repr=False, compare=False)
+    limited: bool = field(init=False, repr=False, compare=False)  # any of the three: else a command passes as it is
 
     def __post_init__(self) -> None:
         if not self.rudder_limit_deg > 0:
@@ -56,6 +57,8 @@ class RudderLimits:
         object.__setattr__(self, "grid_edge_deg", edge)
         object.__setattr__(self, "rate_limited", math.isfinite(self.rudder_rate_limit_deg_s))
         object.__setattr__(self, "deflection_limited", math.isfinite(self.rudder_limit_deg))
+        object.__setattr__(self, "limited", self.rate_limited or self.deflection_limited
+                           or self.rudder_resolution_deg > 0)
 
 
 def grid_edge(limit: float, resolution: float) -> float:
@@ -85,9 +88,13 @@ def limit_rudder(raw_deg: Any, previous_deg: Any, limits: RudderLimits, dt_s: fl
         if not finite.all():  # a diverged law: neutral where not finite, marked saturated
             cmd, saturated = limit_rudder(np.where(finite, raw_deg, 0.0), previous_deg, limits, dt_s)
             return cmd, saturated | ~finite
+        if not limits.limited:  # nothing to limit: nothing changed, nothing saturated
+            return raw_deg.copy(), np.zeros(raw_deg.shape, dtype=bool)
         clip = _clip_array
     elif not math.isfinite(raw_deg):
         return limit_rudder(0.0, previous_deg, limits, dt_s)[0], True
+    elif not limits.limited:
+        return raw_deg, False
     else:
         clip = _clip_float
     cmd = raw_deg
@@ -100,8 +107,4 @@ def limit_rudder(raw_deg: Any, previous_deg: Any, limits: RudderLimits, dt_s: fl
         cmd = quantise(cmd, limits.rudder_resolution_deg)
         if limits.deflection_limited:
             cmd = clip(cmd, -limits.grid_edge_deg, limits.grid_edge_deg)
-    if cmd is raw_deg:  # no limit is active: nothing changed, nothing saturated
-        if isinstance(raw_deg, np.ndarray):
-            return raw_deg.copy(), np.zeros(raw_deg.shape, dtype=bool)
-        return raw_deg, False
     return cmd, abs(cmd - raw_deg) > 0.5 * limits.rudder_resolution_deg + 1e-12

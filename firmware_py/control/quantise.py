@@ -7,6 +7,7 @@ round trip bit for bit; the simulator uses it to apply the wire resolution witho
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -20,5 +21,7 @@ def quantise(value: Any, scale: float, offset: float = 0.0) -> Any:
     if scale <= 0:
         return value
     if isinstance(value, (float, int)):  # a tuple: isinstance is cheapest with one (np.float64 is a float)
+        if not math.isfinite(value):  # inf and NaN stay as they are, as np.round leaves them (a diverged run)
+            return value
         return round((value - offset) / scale) * scale + offset
     return np.round((np.asarray(value, dtype=float) - offset) / scale) * scale + offset
