@@ -16,10 +16,17 @@ Encoding (``Encoder``)
     sender).  Enumerations must have a ``VAL_`` entry; integer signals must be
     integral.
 
+Packing (both directions) is generated from the DBC at start-up, per message (``Layout``): each signal's shift,
+mask and sign, its allowed raw range and choices, and cantools' own scaling; a message the generated codec does not
+cover (a big-endian, float or multiplexed signal, a scaled enumeration) is packed by cantools. The generated codec
+is proven equal to cantools on every frame of the receive fuzz corpus (``tests/unit/test_codec_generated.py``);
+``Encoder(generated=False)`` and ``Decoder(generated=False)`` use cantools alone.
+
 Decoding (``Decoder``) never raises; it returns ``Accepted`` or ``Rejected``.
     Checks in order: error / remote / extended / FD frame, unknown id, length != 8 or DLC != 8,
-    CRC (E2E messages), alive counter, unpack, finiteness, range.  Any
-    unexpected exception becomes ``RejectReason.MALFORMED``.
+    CRC (E2E messages), alive counter, unpack, finiteness, range (on the raw
+    integers where the codec is generated).  Any unexpected exception becomes
+    ``RejectReason.MALFORMED``.
 
     Alive counter, AUTOSAR E2E Profile 2 receiver semantics with
     MaxDeltaCounter = ``MAX_DELTA_COUNTER`` (3), per message:
@@ -49,7 +56,7 @@ import functools
 import math
 import typing
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from enum import Enum, Flag
 
 import can
@@ -134,6 +141,76 @@ def _converter(annotation: object, sig: Signal) -> Callable[[float | int], objec
     raise TypeError(f"unsupported message field type {annotation!r}")
 
 
+def _raw_interval(sig: Signal, lo: float, hi: float) -> tuple[int, int]:
+    """The raw values of ``sig`` whose physical value (cantools' arithmetic, ``raw * scale + offset``) lies in
+    ``[lo, hi]``: an interval, the value being monotonic in the raw value (empty: low > high)."""
+    half = 1 << (sig.length - 1)
+    r_min, r_max = (-half, half - 1) if sig.is_signed else (0, (1 << sig.length) - 1)
+
+    def inside(raw: int) -> bool:
+        return lo <= raw * sig.scale + sig.offset <= hi
+
+    guess = round(((lo + hi) / 2 - sig.offset) / sig.scale) if math.isfinite(lo + hi) else 0
+    mid = next((r for r in range(guess - 2, guess + 3) if r_min <= r <= r_max and inside(r)), None)
+    if mid is None:
+        mid = next((r for r in (r_min, r_max) if inside(r)), None)
+    if mid is None:
+        return 1, 0
+
+    def edge(inner: int, outer: int) -> int:  # the last raw value inside from ``inner`` towards ``outer``
+        if inside(outer):
+            return outer
+        while abs(outer - inner) > 1:
+            between = (inner + outer) // 2
+            inner, outer = (between, outer) if inside(between) else (inner, between)
+        return inner
+    return edge(mid, r_min), edge(mid, r_max)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """One message's packing, generated from the DBC at start-up (little-endian integer signals, one frame of 8
+    bytes): per application signal, in field order, where its bits sit, what raw values the contract allows and how
+    cantools scales them.
+
+    ``unpack``: (signal, shift, mask, sign bit (0: unsigned), checked, raw low, raw high, raw choices or None, scale,
+    offset, converter); ``checked`` is false for a signal whose raw bits cannot leave the contract.
+    ``pack``: (shift, mask, cantools' own ``numeric_scaled_to_raw``). ``counter_shift``: where the alive counter sits.
+    ``sizes``: signals per field (all 1: the fields are the signals).
+    """
+
+    unpack: tuple[tuple[str, int, int, int, bool, int, int, frozenset[int] | None, float, float,
+                        Callable[[float | int], object]], ...]
+    pack: tuple[tuple[int, int, Callable[[float], int | float]], ...]
+    counter_shift: int
+    sizes: tuple[int, ...]
+
+
+def _layout(message: DbcMessage, fields_: tuple[tuple[str, tuple[str, ...]], ...],
+            converters: tuple[Callable[[float | int], object], ...],
+            checks: list[tuple[str, float, float, frozenset[int] | None]], counter: str) -> Layout | None:
+    """The generated packing of ``message``, or None where cantools must pack it (see the module docstring)."""
+    if message.length != FRAME_LENGTH or message.is_multiplexed() or message.is_container:
+        return None
+    for sig in message.signals:
+        if sig.byte_order != "little_endian" or sig.is_float or (sig.choices and (sig.scale != 1 or sig.offset != 0)):
+            return None
+    checked = {name: (lo, hi, choices) for name, lo, hi, choices in checks}
+    unpack, pack = [], []
+    for (_, names), convert in zip(fields_, converters, strict=True):
+        for name in names:
+            sig = message.get_signal_by_name(name)
+            mask = (1 << sig.length) - 1
+            sign = 1 << (sig.length - 1) if sig.is_signed else 0
+            lo, hi, choices = checked.get(name, (-math.inf, math.inf, None))
+            raw_lo, raw_hi = _raw_interval(sig, lo, hi)
+            unpack.append((name, sig.start, mask, sign, name in checked, raw_lo, raw_hi, choices, sig.scale,
+                           sig.offset, convert if len(names) == 1 else float))
+            pack.append((sig.start, mask, sig.conversion.numeric_scaled_to_raw))
+    counter_shift = message.get_signal_by_name(counter).start if counter else 0
+    return Layout(tuple(unpack), tuple(pack), counter_shift, tuple(len(names) for _, names in fields_))
+
+
 @dataclass(frozen=True)
 class MessageSpec:
     """One message of the contract: its class, DBC message, E2E DataIDs and field <-> signal mapping."""
@@ -151,10 +228,60 @@ class MessageSpec:
     counter: str = ""
     # (signal, converter) per field when every field carries one signal, else None
     single_fields: tuple[tuple[str, Callable[[float | int], object]], ...] | None = None
+    layout: Layout | None = None  # the generated packing (None: cantools packs this message)
 
     @property
     def protected(self) -> bool:
         return self.data_ids is not None
+
+    def unpacked(self, payload: bytes | bytearray) -> Message | tuple[RejectReason, str]:
+        """The typed message of an 8-byte payload, or the problem of the first signal outside the contract (checked
+        on the raw integer; the problem names its physical value as cantools scales it). Generated codec only."""
+        layout = self.layout
+        x = int.from_bytes(payload, "little")
+        args = []
+        for name, shift, mask, sign, checked, lo, hi, choices, scale, offset, convert in layout.unpack:  # type: ignore
+            raw = (x >> shift) & mask
+            if raw & sign:  # two's complement
+                raw -= sign << 1
+            if checked and (not lo <= raw <= hi or (choices is not None and raw not in choices)):
+                return signal_problem(self.name, self.dbc_message.get_signal_by_name(name),  # type: ignore[return-value]
+                                      raw * scale + offset)
+            args.append(convert(raw * scale + offset))
+        if self.single_fields is not None:
+            return self.cls(*args)  # type: ignore[no-any-return]
+        grouped, k = [], 0
+        for n in layout.sizes:  # type: ignore[union-attr]
+            grouped.append(args[k] if n == 1 else tuple(args[k:k + n]))
+            k += n
+        return self.cls(*grouped)  # type: ignore[no-any-return]
+
+    def packed(self, msg: Message, counter: int) -> bytearray:
+        """The 8 bytes of ``msg`` with ``counter`` in its alive-counter bits and a zero CRC (``encode_frame``'s
+        checks, in its order). Generated codec only."""
+        layout = self.layout
+        x = 0
+        k = 0
+        for attr, names in self.fields:
+            value = getattr(msg, attr)
+            if len(names) == 1:
+                value = (int(value) if isinstance(value, int) else value,)
+            elif len(value) != len(names):
+                raise ValueError(f"{self.cls.__name__}.{attr} needs {len(names)} values, got {len(value)}")
+            for v in value:
+                name, lo, hi, integral, choices = self.encode_checks[k]
+                if type(v) is not float and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                    raise ValueError(f"{self.name}.{name} = {v!r} is not a number")
+                if not lo <= v <= hi or (integral and v != int(v)) or (choices is not None and v not in choices):
+                    raise ValueError(signal_problem(self.name, self.dbc_message.get_signal_by_name(name), v)[1])
+                shift, mask, to_raw = layout.pack[k]  # type: ignore[union-attr]
+                x |= (to_raw(v) & mask) << shift
+                k += 1
+        if self.data_ids is not None:
+            if not 0 <= counter < COUNTER_MODULO:
+                raise ValueError(f"E2E counter {counter} outside 0..15")
+            x |= counter << layout.counter_shift  # type: ignore[union-attr]
+        return bytearray(x.to_bytes(FRAME_LENGTH, "little"))
 
     def to_signals(self, msg: Message) -> dict[str, float | int]:
         """The application signals of ``msg`` in physical units (enums and flags as ints)."""
@@ -230,7 +357,8 @@ def _spec(cls: type) -> MessageSpec:
     single = (tuple((names[0], c) for (_, names), c in zip(fields_, converters, strict=True))
               if all(len(names) == 1 for _, names in fields_) else None)
     return MessageSpec(cls, name, message.frame_id, message, data_ids, fields_, converters, tuple(checks),
-                       tuple(encode_checks), crc, counter, single)
+                       tuple(encode_checks), crc, counter, single, _layout(message, fields_, converters, checks,
+                                                                           counter))
 
 
 @functools.cache
@@ -293,6 +421,16 @@ def encode_frame(msg: Message, counter: int = 0) -> tuple[int, bytes]:
 
 
 def _encode(spec: MessageSpec, msg: Message, counter: int) -> tuple[int, bytes]:
+    return spec.frame_id, bytes(_frame_data(spec, msg, counter))
+
+
+def _frame_data(spec: MessageSpec, msg: Message, counter: int) -> bytearray:
+    """The 8 bytes of ``msg``, E2E-protected with ``counter`` if the message is protected."""
+    if spec.layout is not None:  # the generated codec
+        data = spec.packed(msg, counter)
+        if spec.data_ids is not None:
+            e2e_p02_protect(data, spec.data_ids, length=FRAME_LENGTH, increment_counter=False)
+        return data
     values = spec.to_signals(msg)
     problem = spec.encode_problem(values)
     if problem is not None:
@@ -305,7 +443,7 @@ def _encode(spec: MessageSpec, msg: Message, counter: int) -> tuple[int, bytes]:
     data = bytearray(spec.dbc_message.encode(values, scaling=True, strict=False))  # checked above, more clearly
     if spec.data_ids is not None:
         e2e_p02_protect(data, spec.data_ids, length=FRAME_LENGTH, increment_counter=False)
-    return spec.frame_id, bytes(data)
+    return data
 
 
 def frame_counter(data: bytes) -> int:
@@ -326,41 +464,54 @@ def to_can_message(frame_id: int, data: bytes, timestamp: float = 0.0) -> can.Me
 # --- stateful shells ---------------------------------------------------------------------------------------
 
 
-class Encoder:
-    """Encodes typed messages; owns the per-message E2E alive counter (0..15)."""
+def _specs_of(generated: bool) -> dict[type, MessageSpec]:
+    """The specs by class, with their generated packing or (``generated=False``) cantools packing every message."""
+    return specs() if generated else {cls: replace(s, layout=None) for cls, s in specs().items()}
 
-    def __init__(self) -> None:
+
+class Encoder:
+    """Encodes typed messages; owns the per-message E2E alive counter (0..15). ``generated=False``: cantools packs
+    every message (the reference the generated codec is proven against)."""
+
+    def __init__(self, generated: bool = True) -> None:
         self._counters: dict[str, int] = {}
+        self._specs = _specs_of(generated)
 
     def next_counter(self, message: Message | type | str) -> int:
         """Counter the next frame of ``message`` will carry."""
         return self._counters.get(spec_of(message).name, 0)
 
+    def _data(self, msg: Message) -> tuple[MessageSpec, bytearray]:
+        """The spec and the protected bytes of ``msg``; the counter advances only if encoding succeeds."""
+        spec = self._specs[type(msg)]
+        counter = self._counters.get(spec.name, 0)
+        data = _frame_data(spec, msg, counter)
+        if spec.data_ids is not None:
+            self._counters[spec.name] = (counter + 1) % COUNTER_MODULO
+        return spec, data
+
     def encode(self, msg: Message) -> tuple[int, bytes]:
         """(arbitration id, 8 bytes); the counter advances only if encoding succeeds."""
-        spec = spec_of(msg)
-        counter = self._counters.get(spec.name, 0)
-        frame = _encode(spec, msg, counter)
-        if spec.protected:
-            self._counters[spec.name] = (counter + 1) % COUNTER_MODULO
-        return frame
+        spec, data = self._data(msg)
+        return spec.frame_id, bytes(data)
 
     def encode_can(self, msg: Message, timestamp: float = 0.0) -> can.Message:
-        """``encode`` wrapped in a ``can.Message``."""
-        return to_can_message(*self.encode(msg), timestamp=timestamp)
+        """``encode`` as a python-can classical 11-bit data frame."""
+        spec, data = self._data(msg)
+        return can.Message(arbitration_id=spec.frame_id, data=data, is_extended_id=False, timestamp=timestamp)
 
 
 class Decoder:
     """Validates and decodes frames; never raises.  See the module docstring for the policy."""
 
-    def __init__(self, max_delta_counter: int = MAX_DELTA_COUNTER) -> None:
+    def __init__(self, max_delta_counter: int = MAX_DELTA_COUNTER, generated: bool = True) -> None:
         if not 1 <= max_delta_counter < COUNTER_MODULO:
             raise ValueError("max_delta_counter must be 1..15")
         self.max_delta_counter = max_delta_counter
         self.rejections: collections.Counter[RejectReason] = collections.Counter()
         self.lost_frames = 0
         self._last: dict[str, int] = {}
-        self._specs = specs_by_id()
+        self._specs = specs_by_id() if generated else {i: replace(s, layout=None) for i, s in specs_by_id().items()}
 
     def reset_counters(self) -> None:
         """Zero the rejection and lost-frame statistics (sequence state is kept)."""
@@ -426,7 +577,7 @@ class Decoder:
         spec = self._specs.get(frame_id)
         if spec is None:
             return Rejected(RejectReason.UNKNOWN_ID, frame_id, f"id 0x{frame_id:03X} is not in the contract")
-        payload = bytes(data)
+        payload = data if type(data) is bytearray or type(data) is bytes else bytes(data)  # (no copy of a frame's)
         if len(payload) != FRAME_LENGTH:
             return Rejected(RejectReason.WRONG_LENGTH, frame_id, f"{spec.name}: {len(payload)} bytes, expected 8")
         if dlc is not None and dlc != FRAME_LENGTH:
@@ -445,11 +596,16 @@ class Decoder:
                 self._last[spec.name] = counter  # resync on the jump; next consecutive frame is accepted
                 return Rejected(RejectReason.COUNTER_JUMP, frame_id, f"{spec.name}: counter jumped by {delta} "
                                 f"(max {self.max_delta_counter}); resynchronised")
-        values = spec.dbc_message.decode(payload, decode_choices=False, scaling=True)
-        problem = spec.decoded_problem(values)  # type: ignore[arg-type]
-        if problem is not None:
-            return Rejected(problem[0], frame_id, problem[1])
-        message = spec.from_signals(values)  # type: ignore[arg-type]
+        if spec.layout is not None:  # the generated codec: checks on the raw integers
+            message = spec.unpacked(payload)
+            if type(message) is tuple:
+                return Rejected(message[0], frame_id, message[1])
+        else:
+            values = spec.dbc_message.decode(payload, decode_choices=False, scaling=True)
+            problem = spec.decoded_problem(values)  # type: ignore[arg-type]
+            if problem is not None:
+                return Rejected(problem[0], frame_id, problem[1])
+            message = spec.from_signals(values)  # type: ignore[arg-type]
         if spec.data_ids is not None:
             self._last[spec.name] = counter
         return Accepted(message, 0 if delta is None else delta - 1, frame_id)

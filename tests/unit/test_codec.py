@@ -19,6 +19,7 @@ from firmware_py.wire.codec import (
     Accepted,
     Decoder,
     Encoder,
+    MessageSpec,
     Rejected,
     RejectReason,
     encode_frame,
@@ -480,8 +481,14 @@ def test_unexpected_exception_becomes_malformed(monkeypatch: pytest.MonkeyPatch)
     def boom(*_a: object, **_k: object) -> None:
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(dbc.message("PLANT_STATUS"), "decode", boom)
-    result = Decoder().decode(*Encoder().encode(PlantStatus(1.0, PlantFault(0), True, 1)))
+    frame = Encoder().encode(PlantStatus(1.0, PlantFault(0), True, 1))
+    monkeypatch.setattr(dbc.message("PLANT_STATUS"), "decode", boom)  # cantools' unpacking raises
+    result = Decoder(generated=False).decode(*frame)
+    assert (
+        isinstance(result, Rejected) and result.reason is RejectReason.MALFORMED and "boom" in result.detail
+    )
+    monkeypatch.setattr(MessageSpec, "unpacked", boom)  # and so does the generated codec's
+    result = Decoder().decode(*frame)
     assert (
         isinstance(result, Rejected) and result.reason is RejectReason.MALFORMED and "boom" in result.detail
     )
