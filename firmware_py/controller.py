@@ -65,6 +65,9 @@ _FEEDBACK_TIMEOUT, _E2E_ERROR, _BUS_ERROR, _SATURATED, _OVERRUN, _ID_CONFLICT = 
 NODE = "CONTROLLER"  # this node's name in the DBC
 STATES_KEPT = 64  # the summary keeps the last this many states: memory stays flat however often the state changes
 _FAILSAFE_FAULTS = _FEEDBACK_TIMEOUT | _E2E_ERROR | _BUS_ERROR
+# what the TRACKING path compares every tick, as module constants: an enum member looked up on its class costs about
+# 0.13 us in CPython 3.11 (the metaclass), a global a few nanoseconds
+_TRACKING, _TRACK, _SETPOINT = CtrlState.TRACKING, ModeReq.TRACK, Reference.SETPOINT
 
 
 class BurstMonitor:
@@ -227,6 +230,8 @@ class ControllerCore:
         # states and modes are enum singletons: ``is`` compares them at the cost of a pointer
         faults = self.faults & _FAILSAFE_FAULTS
         s, mode = self.state, self.mode_req
+        if s is _TRACKING and mode is _TRACK and not faults:  # tracking goes on: no transition
+            return
         if s is CtrlState.BOOT:
             self._enter(CtrlState.DISARMED, now_s)
             s = self.state
@@ -249,7 +254,7 @@ class ControllerCore:
 
     def _reference(self, now_s: float) -> YawReference:
         """(psi_d [deg], psi_d' [deg/s], psi_d'' [deg/s²]) for this tick."""
-        if self.reference is not Reference.SETPOINT:
+        if self.reference is not _SETPOINT:
             spec = get_reference(self.reference.name.lower())
             return tuple(float(x) for x in evaluate(spec, now_s - self.tracking_since_s))  # type: ignore[return-value]
         sp = self.setpoint
@@ -265,8 +270,8 @@ class ControllerCore:
         self.faults = self._active_faults(now_s)
         self._transition(now_s)
         rudder, saturated = 0.0, False
-        if self.state is CtrlState.TRACKING and self.feedback is not None:
-            fb = self.feedback
+        if self.state is _TRACKING:  # (entered only with fresh valid feedback: ``feedback`` is set)
+            fb: YawFeedback = self.feedback  # type: ignore[assignment]
             yaw_ref, yaw_rate_ref, yaw_acc_ref = self._reference(now_s)
             raw = self.law.step(fb.yaw_deg, fb.yaw_rate_deg_s, yaw_ref, yaw_rate_ref, yaw_acc_ref, self.last_sent_deg,
                                 self.last_saturated)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import signal
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 
 import can
 
@@ -73,14 +73,15 @@ class BusEndpoint:
         while (frame := self.recv(0.0)) is not None:
             take(frame)
 
-    def send(self, messages: Iterable[Message], timeout_s: float = 0.0) -> list[Message]:
-        """Encode and send each message; returns those whose send failed (each is logged, none raises)."""
-        failed: list[Message] = []
+    def send(self, messages: Iterable[Message], timeout_s: float = 0.0) -> Sequence[Message]:
+        """Encode and send each message; returns those whose send failed (each is logged, none raises; nothing is
+        allocated when every send goes through)."""
+        failed: list[Message] | tuple[()] = ()
         for msg in messages:
             try:
                 self.bus.send(self.encoder.encode_can(msg), timeout=timeout_s)
             except (can.CanError, OSError) as exc:
-                failed.append(msg)
+                failed = [*failed, msg]
                 self._send_warning.warning("send of %s failed: %s", type(msg).__name__, exc)
         return failed
 

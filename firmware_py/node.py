@@ -44,10 +44,36 @@ def _histogram_us() -> HdrHistogram:
     return HdrHistogram(1, 1_000_000_000, 2)
 
 
+class Tally:
+    """What the loop records into a histogram every tick: whole microseconds below ``FLAT_US`` are counted one list
+    slot each (an increment, where ``HdrHistogram.record_value`` costs four Python calls), larger ones recorded at
+    once; ``fold`` moves the counts into the histogram (a fixed 32 KiB however long the run)."""
+
+    FLAT_US = 4096
+
+    def __init__(self, histogram: HdrHistogram) -> None:
+        self.histogram = histogram
+        self.counts = [0] * self.FLAT_US
+
+    def record(self, us: int) -> None:
+        if 0 <= us < self.FLAT_US:
+            self.counts[us] += 1
+        else:
+            self.histogram.record_value(us)
+
+    def fold(self) -> HdrHistogram:
+        """The histogram with every count recorded so far (the counts start again from zero)."""
+        for us, n in enumerate(self.counts):
+            if n:
+                self.histogram.record_value(us, n)
+        self.counts = [0] * self.FLAT_US
+        return self.histogram
+
+
 @dataclass
 class Summary:
-    """A run's figures. Lateness and tick time are streaming histograms, and only the last states are kept,
-    so memory stays flat however long the run. Tick time is wall time from the tick's start to its last frame sent
+    """A run's figures. Lateness and tick time are streaming histograms (the loop tallies into them, ``Tally``), and
+    only the last states are kept, so memory stays flat however long the run. Tick time is wall time from the tick's start to its last frame sent
     (``time.perf_counter``): what the next deadline sees, preemption included; a thread-CPU clock would cost a
     system call per reading."""
 
@@ -107,9 +133,11 @@ class ControllerNode:
         self.core = ControllerCore(settings, autostart=autostart, start_s=clock())
         self.now_s = self.core.tracking_since_s  # the core's time of the frame or tick being handled
         self.summary = Summary()
+        self._lateness_us, self._tick_us = Tally(self.summary.lateness_us), Tally(self.summary.tick_us)
         self.stopping = False
         self._overrun_warning = Throttled(log)
         self._error_frame_warning = Throttled(log)
+        self._take = self._receive_now  # what ``drain`` hands each frame to (bound once, not per tick)
 
     # -- one tick ---------------------------------------------------------------------------------------------
     def receive(self, frame: can.Message, now_s: float):
@@ -120,9 +148,12 @@ class ControllerNode:
             self._error_frame_warning.warning("%s on the bus: %s", "bus-off" if busoff else "error frame", frame)
         return self.core.on_frame(self.endpoint.decoder.decode_can(frame), now_s)
 
+    def _receive_now(self, frame: can.Message) -> None:
+        self.receive(frame, self.now_s)
+
     def drain(self, now_s: float) -> None:
         self.now_s = now_s
-        self.endpoint.drain(lambda frame: self.receive(frame, now_s))
+        self.endpoint.drain(self._take)
 
     def send(self, report: TickReport, now_s: float) -> None:
         for msg in self.endpoint.send(report.sent):  # ENOBUFS, buffer full, bus-off: count, keep the rate
@@ -132,7 +163,7 @@ class ControllerNode:
         t0 = time.perf_counter()
         report = self.core.tick(now_s)
         self.send(report, now_s)
-        self.summary.tick_us.record_value(round((time.perf_counter() - t0) * 1e6))
+        self._tick_us.record(round((time.perf_counter() - t0) * 1e6))
         self.summary.ticks += 1
         if self.core.transitions:  # every transition of this tick, in order (state changes only: rare)
             for before, after in self.core.transitions:
@@ -184,7 +215,7 @@ class ControllerNode:
                 self.core.on_overrun(d.missed)
                 self._overrun_warning.warning("overrun: %d tick(s) skipped", d.missed)
             self.core.on_lateness(d.lateness_s)
-            self.summary.lateness_us.record_value(round(d.lateness_s * 1e6))
+            self._lateness_us.record(round(d.lateness_s * 1e6))
             self.drain(d.start_s)
             self.step(d.start_s)
             # the youngest generation, at most once a second, only when the next deadline is far enough away
@@ -234,6 +265,8 @@ class ControllerNode:
         log.info("final frames: neutral RUDDER_CMD and CTRL_STATUS %s", "sent" if not failed else
                  f"NOT sent ({len(failed)} send(s) failed)")
         s = self.summary
+        self._lateness_us.fold()
+        self._tick_us.fold()
         s.rejected = {r.value: n for r, n in self.core.rejections.items()}
         s.lost_frames = self.core.lost_frames
         s.bus_errors = self.core.bus_error_count

@@ -8,7 +8,9 @@ plant that sends ``YAW_SETPOINT`` and ``YAW_FEEDBACK`` before each tick (the con
 * baseline: the same I/O with the bare libraries: receive both frames, decode each with cantools and check its
   E2E Profile 2 CRC with autosar-e2e; encode one ``RUDDER_CMD`` with cantools, protect it, send it. Nothing else.
 
-Both in thread CPU time (``time.thread_time``), the first 1000 ticks dropped as warm-up. ``parts_us`` times the
+Both in thread CPU time (``time.thread_time``), the first 1000 ticks dropped as warm-up. The ratio is that of the
+two medians; ``ratio_blocks`` gives its spread (the ratio of medians in each block of 1000 ticks), ``baseline_us``
+the baseline's own percentiles (p10, p50, p90, p99), so the ratio can be checked. ``parts_us`` times the
 tick's parts one by one in the same loop (``time.perf_counter``: they are a few microseconds each): decode (both
 frames), law, limits, encode, send. ``realtime`` runs the task on its own deadlines (``run_timer``, autostart, no
 plant: FAILSAFE neutral frames, the summary's lateness histogram) for the given seconds.
@@ -41,12 +43,25 @@ from firmware_py.wire.messages import (
 )
 
 WARM_UP = 1000
+BASELINE = ("receive YAW_SETPOINT and YAW_FEEDBACK, cantools-decode both and check their P02 CRC with autosar-e2e; "
+            "cantools-encode, protect and send one RUDDER_CMD")
 VALID = FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID
+
+
+BLOCK = 1000  # ticks per block of the ratio's spread
 
 
 def _p(values: list[float]) -> dict[str, float]:
     a = np.asarray(values)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
+    return {f"p{q}": float(np.percentile(a, q)) for q in (50, 99, 10, 90)}
+
+
+def _block_ratios(tick_us: list[float], base_us: list[float]) -> dict[str, float]:
+    """The ratio of medians in each block of ``BLOCK`` ticks: how much it moves within the run (min, median, max)."""
+    t, b = np.asarray(tick_us), np.asarray(base_us)
+    ratios = [np.median(t[k:k + BLOCK]) / np.median(b[k:k + BLOCK]) for k in range(0, len(t) - BLOCK + 1, BLOCK)]
+    return {"min": float(np.min(ratios)), "p50": float(np.median(ratios)), "max": float(np.max(ratios)),
+            "blocks": len(ratios)}
 
 
 class _Baseline:
@@ -136,8 +151,8 @@ def tick_cost(ticks: int = 20000, settings: config.ControllerSettings | None = N
     base.close()
     tick, baseline = _p(tick_us[WARM_UP:]), _p(base_us[WARM_UP:])
     return {"ticks": ticks, "state": state, "tick_us": tick, "baseline_us": baseline,
-            "ratio": tick["p50"] / baseline["p50"],
-            "parts_us": {k: float(np.median(v[WARM_UP:])) for k, v in parts.items()}}
+            "ratio": tick["p50"] / baseline["p50"], "ratio_blocks": _block_ratios(tick_us[WARM_UP:], base_us[WARM_UP:]),
+            "baseline": BASELINE, "parts_us": {k: float(np.median(v[WARM_UP:])) for k, v in parts.items()}}
 
 
 def realtime(seconds: float, settings: config.ControllerSettings | None = None) -> dict[str, object]:

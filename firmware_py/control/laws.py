@@ -33,6 +33,7 @@ controller default is ``tde_filter_s = 1.0`` and ``duav sim --tde-filter 0`` sho
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -312,7 +313,8 @@ class _Smooth:
         z = 0.0 * (yaw + rate + e)  # a zero of the inputs' shape (a float, or an array of the batch)
         self.ops = _ArrayOps if isinstance(z, np.ndarray) else _FloatOps
         self.delta_hat = tau_prev + z
-        self.delta_hat_hist = [self.delta_hat] * (self.design.feedback_delay_samples + 1)  # k-1 ... k-d-1
+        d = self.design.feedback_delay_samples
+        self.delta_hat_hist = collections.deque([self.delta_hat] * (d + 1), maxlen=d + 1)  # k-1 ... k-d-1
         self.rate_prev = rate + z
         self.lambda_1 = self.lambda_hat = z
         self.e_hat, self.de_prev = e + z, de + z
@@ -330,7 +332,7 @@ class _Smooth:
         e, de = yaw_ref - yaw, rate_ref - rate
         if not self.started:
             self._start(yaw, rate, e, de, acc_ref, tau_prev)
-        self.delta_hat_hist = [self.delta_hat, *self.delta_hat_hist[:-1]]
+        self.delta_hat_hist.appendleft(self.delta_hat)  # (the oldest falls off the end)
         self.delta_hat = self.delta_hat + self.a_delta * (tau_prev - self.delta_hat)  # S1
         a_omega = self.a_omega
         self.e_hat = self.e_hat + 0.5 * self.dt_s * (de + self.de_prev) + self.a_psi * (e - self.e_hat)  # S3

@@ -36,6 +36,7 @@ def _do_bench(args: argparse.Namespace) -> int:
 
     from firmware_py import config
     from hil import bench
+    from hil.bench import BLOCK
     from hil.progress import Progress
 
     settings = config.build(Path(args.config) if args.config else None)
@@ -55,10 +56,14 @@ def _do_bench(args: argparse.Namespace) -> int:
         print(json.dumps(result))
         return 0
     t, b, parts = result["tick_us"], result["baseline_us"], result["parts_us"]
-    print(f"{result['ticks']} ticks on the virtual bus (state {result['state']}), thread CPU time:")
-    print(f"  tick      p50 {t['p50']:7.1f} us  p99 {t['p99']:7.1f} us")  # type: ignore[index]
-    print(f"  baseline  p50 {b['p50']:7.1f} us  p99 {b['p99']:7.1f} us   (the same I/O, bare libraries)")  # type: ignore
-    print(f"  ratio of medians {result['ratio']:.2f}")
+    r = result["ratio_blocks"]
+    print(f"{result['ticks']} ticks on the virtual bus (state {result['state']}), thread CPU time, interleaved:")
+    for name, x in (("tick", t), ("baseline", b)):
+        print(f"  {name:8s}  p50 {x['p50']:7.1f} us  (p10 {x['p10']:.1f}, p90 {x['p90']:.1f}, "  # type: ignore[index]
+              f"p99 {x['p99']:.1f} us)")  # type: ignore[index]
+    print(f"  baseline: {result['baseline']} (bare python-can, cantools, autosar-e2e)")
+    print(f"  ratio of medians {result['ratio']:.2f} (per block of {BLOCK} ticks: min {r['min']:.2f}, "  # type: ignore
+          f"median {r['p50']:.2f}, max {r['max']:.2f})")  # type: ignore[index]
     print("  parts p50: " + ", ".join(f"{k} {v:.1f} us" for k, v in parts.items()))  # type: ignore[union-attr]
     rt = result["realtime"]
     if rt:
