@@ -73,9 +73,9 @@ class Tally:
 @dataclass
 class Summary:
     """A run's figures. Lateness and tick time are streaming histograms (the loop tallies into them, ``Tally``), and
-    only the last states are kept, so memory stays flat however long the run. Tick time is wall time from the tick's start to its last frame sent
-    (``time.perf_counter``): what the next deadline sees, preemption included; a thread-CPU clock would cost a
-    system call per reading."""
+    only the last states are kept, so memory stays flat however long the run. Tick time is wall time from the tick's
+    start to its last frame sent (``time.perf_counter``): what the next deadline sees, preemption included; a
+    thread-CPU clock would cost a system call per reading."""
 
     ticks: int = 0
     overruns: int = 0

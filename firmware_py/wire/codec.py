@@ -62,6 +62,7 @@ from enum import Enum, Flag
 import can
 from cantools.database.can import Message as DbcMessage
 from cantools.database.can import Signal
+from cantools.database.conversion import LinearConversion
 from e2e.p02 import e2e_p02_check, e2e_p02_protect
 
 from firmware_py.wire import dbc
@@ -175,13 +176,14 @@ class Layout:
 
     ``unpack``: (signal, shift, mask, sign bit (0: unsigned), checked, raw low, raw high, raw choices or None, scale,
     offset, converter); ``checked`` is false for a signal whose raw bits cannot leave the contract.
-    ``pack``: (shift, mask, cantools' own ``numeric_scaled_to_raw``). ``counter_shift``: where the alive counter sits.
-    ``sizes``: signals per field (all 1: the fields are the signals).
+    ``pack``: (shift, mask, scale, offset, to_raw): cantools' linear conversion ``round((value - offset) / scale)``
+    written out where the signal has one (``to_raw`` None), else cantools' own ``numeric_scaled_to_raw``.
+    ``counter_shift``: where the alive counter sits. ``sizes``: signals per field (all 1: the fields are the signals).
     """
 
     unpack: tuple[tuple[str, int, int, int, bool, int, int, frozenset[int] | None, float, float,
                         Callable[[float | int], object]], ...]
-    pack: tuple[tuple[int, int, Callable[[float], int | float]], ...]
+    pack: tuple[tuple[int, int, float, float, Callable[[float], int | float] | None], ...]
     counter_shift: int
     sizes: tuple[int, ...]
 
@@ -206,7 +208,9 @@ def _layout(message: DbcMessage, fields_: tuple[tuple[str, tuple[str, ...]], ...
             raw_lo, raw_hi = _raw_interval(sig, lo, hi)
             unpack.append((name, sig.start, mask, sign, name in checked, raw_lo, raw_hi, choices, sig.scale,
                            sig.offset, convert if len(names) == 1 else float))
-            pack.append((sig.start, mask, sig.conversion.numeric_scaled_to_raw))
+            linear = type(sig.conversion) is LinearConversion and not sig.is_float
+            to_raw = None if linear else sig.conversion.numeric_scaled_to_raw
+            pack.append((sig.start, mask, sig.scale, sig.offset, to_raw))
     counter_shift = message.get_signal_by_name(counter).start if counter else 0
     return Layout(tuple(unpack), tuple(pack), counter_shift, tuple(len(names) for _, names in fields_))
 
@@ -260,23 +264,24 @@ class MessageSpec:
         """The 8 bytes of ``msg`` with ``counter`` in its alive-counter bits and a zero CRC (``encode_frame``'s
         checks, in its order). Generated codec only."""
         layout = self.layout
-        x = 0
-        k = 0
+        values: list[object] = []
         for attr, names in self.fields:
             value = getattr(msg, attr)
             if len(names) == 1:
-                value = (int(value) if isinstance(value, int) else value,)
+                values.append(int(value) if isinstance(value, int) else value)
             elif len(value) != len(names):
                 raise ValueError(f"{self.cls.__name__}.{attr} needs {len(names)} values, got {len(value)}")
-            for v in value:
-                name, lo, hi, integral, choices = self.encode_checks[k]
-                if type(v) is not float and (isinstance(v, bool) or not isinstance(v, (int, float))):
-                    raise ValueError(f"{self.name}.{name} = {v!r} is not a number")
-                if not lo <= v <= hi or (integral and v != int(v)) or (choices is not None and v not in choices):
-                    raise ValueError(signal_problem(self.name, self.dbc_message.get_signal_by_name(name), v)[1])
-                shift, mask, to_raw = layout.pack[k]  # type: ignore[union-attr]
-                x |= (to_raw(v) & mask) << shift
-                k += 1
+            else:
+                values.extend(value)
+        x = 0
+        for v, (name, lo, hi, integral, choices), (shift, mask, scale, offset, to_raw) in zip(
+                values, self.encode_checks, layout.pack, strict=True):  # type: ignore[union-attr]
+            if type(v) is not float and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                raise ValueError(f"{self.name}.{name} = {v!r} is not a number")
+            if not lo <= v <= hi or (integral and v != int(v)) or (choices is not None and v not in choices):
+                raise ValueError(signal_problem(self.name, self.dbc_message.get_signal_by_name(name), v)[1])
+            raw = round((v - offset) / scale) if to_raw is None else to_raw(v)
+            x |= (raw & mask) << shift
         if self.data_ids is not None:
             if not 0 <= counter < COUNTER_MODULO:
                 raise ValueError(f"E2E counter {counter} outside 0..15")
