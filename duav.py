@@ -46,6 +46,10 @@ def build_parser(names: Sequence[str] = tuple(COMMANDS)) -> argparse.ArgumentPar
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # The harness's linear algebra is tiny (4x4 matrix exponentials, (B, 4, 3) products): BLAS threads only add waits
+    # for a busy core (measured: scipy's expm of the ZOH 0.04 ms alone, 7.6 ms with both cores busy). Before numpy or
+    # scipy load their OpenBLAS; a value set by the caller wins.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser([command] if command in COMMANDS else list(COMMANDS))

@@ -45,7 +45,12 @@ def sweep(
     dt_s: float = 0.001,
     progress: TextIO | None = None,
 ) -> SweepResult:
-    """Each law on all references with unchanged gains; ``progress`` gets a progress bar (or lines in a log)."""
+    """Each law on all references with unchanged gains; ``progress`` gets a progress bar (or lines in a log).
+
+    ``wall_s`` is the sweep itself: the discretisation's library (``scipy.linalg``, about 0.3 s to import) is loaded
+    before the clock starts, as start-up (the whole process is timed from outside)."""
+    import scipy.linalg  # noqa: F401  (hil.plant imports it where it discretises, once per process)
+
     t0 = time.perf_counter()
     records: list[RunRecord] = []
     bar = Progress(progress, "simulating", len(laws))

@@ -11,7 +11,7 @@ from scipy.linalg import expm
 
 from firmware_py.control.quantise import quantise
 from hil.faults import Faults
-from hil.plant import PLANTS, PlantParams, YawPlant, channel_matrices, plant_params
+from hil.plant import PLANTS, FloatVehicle, PlantParams, YawPlant, channel_matrices, imu_noise, plant_params
 
 K, Q, P = -0.501, -0.46975, -0.1905
 U = np.array([1.0, 2.0, -1.5, 0.5])  # a different constant rudder on each channel [deg]
@@ -196,3 +196,73 @@ def test_realistic_feedback_resolution_is_the_dbcs() -> None:
     r = PLANTS["realistic"]
     assert (r.yaw_resolution_deg, r.yaw_rate_resolution_deg_s) == (dbc.scale("YAW_FEEDBACK", "YAW"),
                                                                    dbc.scale("YAW_FEEDBACK", "YAW_RATE"))
+
+
+# --- one vehicle on floats (``FloatVehicle``): the same plant as one row of ``YawPlant``'s arrays -------------------
+
+def _alike(plant: YawPlant, u: float) -> tuple[float, float]:
+    yaw, rate = plant.step(np.full(4, u))
+    return float(yaw), float(rate)
+
+
+@pytest.mark.parametrize("lag", ["actuator", "sensor", "none"])
+def test_a_vehicle_on_floats_follows_the_arrays(lag: str) -> None:
+    """One channel's ZOH step on floats for four rudders commanded alike: the yaw of the arrays within rounding (the
+    arrays' matrix product may fuse or reorder the same sums), its true yaw the sum of the four components."""
+    params = plant_params("paper", lag_placement=lag, rudder_limit_deg=4.0, rudder_rate_limit_deg_s=300.0)
+    arrays, floats = YawPlant(params), FloatVehicle(params)
+    assert floats.measurement == (0.0, 0.0) and floats.yaw_deg == 0.0
+    for n in range(3000):
+        u = 5.0 * math.sin(n * 0.01) + (3.0 if n % 7 == 0 else 0.0)  # through both servo limits
+        want, got = _alike(arrays, u), floats.step_alike(u)
+        assert got == pytest.approx(want, rel=1e-12, abs=1e-12), n
+        assert floats.applied_deg == float(arrays.applied_deg[0])  # the servo: the same min/max, exactly
+    assert floats.yaw_deg == pytest.approx(float(arrays.yaw_deg), rel=1e-12)
+    assert floats.yaw_rate_deg_s == pytest.approx(float(arrays.yaw_rate_deg_s), rel=1e-12)
+    assert floats.steps == arrays.steps == 3000
+
+
+def test_a_vehicle_on_floats_gets_the_noise_its_row_of_the_batch_gets() -> None:
+    """``imu_noise`` draws what ``YawPlant`` draws for the batch, in its order: at rest the measurement is the noise
+    alone, bit for bit; with the realistic IMU (quantisation, one sample of delay) too."""
+    params = plant_params("realistic", yaw_noise_std_deg=0.5, yaw_rate_noise_std_deg_s=2.0, seed=11)
+    batch = YawPlant(params, batch_shape=(3,))
+    yaw_noise, rate_noise = imu_noise(params, 101, 3)
+    vehicles = [FloatVehicle(params, noise=(yaw_noise[b], rate_noise[b])) for b in range(3)]  # type: ignore[index]
+    assert [v.measurement for v in vehicles] == [(float(batch.measurement[0][b]), float(batch.measurement[1][b]))
+                                                 for b in range(3)]
+    for _ in range(100):
+        yaw, rate = batch.step_alike(np.zeros(3))
+        assert [v.step_alike(0.0) for v in vehicles] == [(float(yaw[b]), float(rate[b])) for b in range(3)]
+    only_rate = replace(params, yaw_noise_std_deg=0.0)
+    assert imu_noise(only_rate, 5, 2)[0] is None and len(imu_noise(only_rate, 5, 2)[1][1]) == 5  # type: ignore[index]
+    assert imu_noise(plant_params("paper"), 5, 2) == (None, None)
+
+
+def test_a_vehicle_on_floats_with_its_own_true_plant_and_delay() -> None:
+    faults = Faults(k_scale=1.3, q_scale=0.6, p_scale=1.4, delay_ms=2.0)
+    params = plant_params("paper", transport_delay_samples=1)
+    arrays, floats = YawPlant(params, faults=faults), FloatVehicle(params, faults=faults)
+    assert floats.delay_samples == arrays.delay_samples == 3
+    for n in range(500):
+        assert floats.step_alike(1.0 + n * 0.01) == pytest.approx(_alike(arrays, 1.0 + n * 0.01), rel=1e-12, abs=1e-15)
+
+
+def test_a_vehicle_on_floats_refuses_what_breaks_its_symmetry_or_lacks_its_noise() -> None:
+    with pytest.raises(ValueError, match="stuck rudder"):
+        FloatVehicle(plant_params("paper"), faults=Faults(stuck_rudder=1))
+    with pytest.raises(ValueError, match="yaw noise must be given"):
+        FloatVehicle(plant_params("paper", yaw_noise_std_deg=0.1))
+    with pytest.raises(ValueError, match="yaw-rate noise must be given"):
+        FloatVehicle(plant_params("paper"), noise=(None, [0.0]))
+    with pytest.raises(ValueError, match="dt_s"):
+        FloatVehicle(plant_params("paper"), dt_s=0.0)
+
+
+def test_a_diverged_vehicle_on_floats_keeps_its_infinities() -> None:
+    params = plant_params("realistic", rudder_limit_deg=math.inf, rudder_rate_limit_deg_s=math.inf)
+    yaw_noise, rate_noise = imu_noise(params, 10, 1)
+    vehicle = FloatVehicle(params, noise=(yaw_noise[0], rate_noise[0]))  # type: ignore[index]
+    for _ in range(3):  # (one sample of transport delay)
+        yaw, _rate = vehicle.step_alike(math.inf)
+    assert not math.isfinite(yaw) and not math.isfinite(vehicle.yaw_deg)  # quantise leaves them, as np.round does

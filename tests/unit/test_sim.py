@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from dataclasses import replace
@@ -13,10 +14,12 @@ import pytest
 
 from duav import main
 from firmware_py.control.quantise import quantise
-from hil import report
+from firmware_py.control.references import get_reference
+from firmware_py.wire.messages import LAW_NAMES
+from hil import metrics, report
 from hil.faults import Faults
 from hil.plant import plant_params
-from hil.sim import RunRecord, sim_settings, simulate
+from hil.sim import FLOAT_BATCH_MAX, RunRecord, closed_loop, on_floats, sim_settings, simulate
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 RESULT_KEYS = {"reference", "law", "rmse", "itae", "iae", "max_abs_error", "control_tv", "diverged"}
@@ -222,3 +225,44 @@ def test_literal_eq6_is_a_bounded_relay_limit_cycle_at_5_hz() -> None:
     assert 4.95 <= f <= 5.1, f
     readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
     assert "growing amplitude" not in readme and "bounded, not growing" in readme
+
+
+# --- the representation chosen by the batch ----------------------------------------------------------------------
+
+def test_small_batches_run_on_floats_and_large_ones_on_arrays() -> None:
+    assert on_floats(1) and on_floats(8) and on_floats(FLOAT_BATCH_MAX - 1)
+    assert not on_floats(FLOAT_BATCH_MAX) and not on_floats(200)
+    assert not on_floats(1, Faults(stuck_rudder=2))  # the four channels differ: the arrays' four-channel state
+
+
+@pytest.mark.parametrize("law", LAW_NAMES)
+@pytest.mark.parametrize(("plant", "wire"), [("paper", False), ("paper", True), ("realistic", False)])
+def test_the_float_loop_equals_the_array_loop(law: str, plant: str, wire: bool) -> None:
+    """The same law, limits and plant on floats (one vehicle per loop) and on arrays (the batch): the same figures
+    within the recording's tolerance (the arrays' matrix products round differently in the last bit), the same
+    commands where nothing rounds differently. Per-run true plants and the realistic IMU noise included."""
+    params = plant_params(plant)
+    specs = [get_reference(r) for r in "abcd"]
+    faults = Faults(k_scale=np.array([1.0, 0.7, 1.3, 1.0]), q_scale=np.array([1.0, 1.2, 0.8, 1.0]),
+                    p_scale=np.array([1.0, 0.9, 1.1, 1.4]))
+    args = (law, specs, params, sim_settings(params))
+    kw = {"n_steps": 3000, "wire": wire, "faults": faults}
+    floats, arrays = closed_loop(*args, floats=True, **kw), closed_loop(*args, floats=False, **kw)  # type: ignore
+    for b in range(4):
+        got = metrics.compute(floats.yaw_ref_deg[:, b] - floats.yaw_meas_deg[:, b], floats.rudder_deg[:, b, None],
+                              floats.saturated[:, b], 0.001)
+        want = metrics.compute(arrays.yaw_ref_deg[:, b] - arrays.yaw_meas_deg[:, b], arrays.rudder_deg[:, b, None],
+                               arrays.saturated[:, b], 0.001)
+        for key, value in want.as_dict().items():
+            assert getattr(got, key) == pytest.approx(value, rel=RECORDING_REL, abs=1e-12), (b, key)
+    np.testing.assert_array_equal(floats.yaw_ref_deg, arrays.yaw_ref_deg)
+    np.testing.assert_allclose(floats.yaw_true_deg, arrays.yaw_true_deg, rtol=1e-9, atol=1e-9)
+    assert floats.saturated.dtype == arrays.saturated.dtype == np.bool_
+
+
+def test_a_stuck_rudder_runs_on_arrays_and_a_diverging_run_on_floats_is_reported() -> None:
+    stuck = simulate("tde-ismc", ["c"], plant_params("paper"), duration_s=0.5, faults=Faults(stuck_rudder=0))
+    assert not stuck[0].diverged
+    unlimited = plant_params("realistic", rudder_limit_deg=math.inf, rudder_rate_limit_deg_s=math.inf)
+    diverged = simulate("smc", ["a"], unlimited, duration_s=4.0, faults=Faults(k_scale=-10.0))
+    assert diverged[0].diverged  # on floats, through the realistic IMU
