@@ -96,8 +96,9 @@ class Trajectories:
 
 # The representation is chosen by the batch: below this many vehicles Python floats, one vehicle per loop, beat
 # numpy arrays of the batch (a step of the batch costs a few dozen numpy calls of about a microsecond each, nearly
-# whatever its size); from it on, the arrays. The crossover measured is in the README ("Benchmarks").
-FLOAT_BATCH_MAX = 32
+# whatever its size; a vehicle on floats 3-9 us a step); from it on, the arrays. Measured crossover: 12 to 24
+# vehicles depending on the law and the plant (README, "Benchmarks").
+FLOAT_BATCH_MAX = 16
 
 
 def on_floats(batch: int, faults: Faults = Faults()) -> bool:
