@@ -160,11 +160,12 @@ def closed_loop(
     ref = tuple(np.stack(x, axis=1) for x in zip(*(evaluate(s, t) for s in specs), strict=True))
     if wire:
         ref = wire_reference(ref)
-    histories = np.empty((4, N, B))  # measured yaw, true yaw, command sent, saturated
+    kinds = (float, float, float, bool)  # the histories: measured yaw, true yaw, command sent, saturated
     with np.errstate(all="ignore"):
         if on_floats(B, faults) if floats is None else floats:
             scales = np.broadcast_arrays(faults.k_scale, faults.q_scale, faults.p_scale, np.zeros(B))[:3]
             noise = imu_noise(params, N + 1, B)
+            runs = []
             for b in range(B):
                 vehicle = FloatVehicle(params, dt_s, replace(faults, k_scale=float(scales[0][b]),
                                                               q_scale=float(scales[1][b]), p_scale=float(scales[2][b])),
@@ -173,22 +174,22 @@ def closed_loop(
                 def part(k: int, b: int = b) -> None:
                     if progress is not None:
                         progress((b * N + k) / (B * N))
-                rows = _loop(settings.make_law(law, dt_s), vehicle, limits, tuple(x[:, b].tolist() for x in ref),
-                             0.0, False, dt_s, part)
-                histories[:, :, b] = rows
+                runs.append(_loop(settings.make_law(law, dt_s), vehicle, limits, tuple(x[:, b].tolist() for x in ref),
+                                  0.0, False, dt_s, part))
+            histories = [np.stack([np.fromiter(run[i], kind, N) for run in runs], axis=1)
+                         for i, kind in enumerate(kinds)]
         else:
             plant = YawPlant(params, dt_s, batch_shape=(B,), faults=faults)
 
             def whole(k: int) -> None:
                 if progress is not None:
                     progress(k / N)
-            rows = _loop(settings.make_law(law, dt_s), plant, limits, ref, np.zeros(B), np.zeros(B, dtype=bool),
-                         dt_s, whole)
-            for h, row in zip(histories, rows, strict=True):
-                h[:] = row
+            run = _loop(settings.make_law(law, dt_s), plant, limits, ref, np.zeros(B), np.zeros(B, dtype=bool), dt_s,
+                        whole)
+            histories = [np.array(rows, dtype=kind).reshape(N, B) for rows, kind in zip(run, kinds, strict=True)]
     if progress is not None:
         progress(1.0)
-    return Trajectories(t, ref[0], histories[0], histories[1], histories[2], histories[3].astype(bool))
+    return Trajectories(t, ref[0], *histories)
 
 
 def simulate(
