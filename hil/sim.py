@@ -169,7 +169,7 @@ def closed_loop(
             for b in range(B):
                 vehicle = FloatVehicle(params, dt_s, replace(faults, k_scale=float(scales[0][b]),
                                                               q_scale=float(scales[1][b]), p_scale=float(scales[2][b])),
-                                       noise=(noise[0] and noise[0][b], noise[1] and noise[1][b]))
+                                       noise=tuple(None if n is None else n[b] for n in noise))  # type: ignore
 
                 def part(k: int, b: int = b) -> None:
                     if progress is not None:
