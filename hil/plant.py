@@ -277,16 +277,11 @@ class FloatVehicle:
 
     def reset(self) -> None:
         self.x = (0.0, 0.0, 0.0)  # one channel: psi*_i [deg], psi*_i' [deg/s], z_i
+        self.yaw_deg = 0.0  # the true yaw psi = sum of the four components psi*_i [deg]
         self.applied_deg = 0.0
         self.steps = 0
         self._history: deque[tuple[float, float]] = deque()
         self.measurement = self._measure()
-
-    @property
-    def yaw_deg(self) -> float:
-        """True yaw psi = sum of the four components [deg]."""
-        x0 = self.x[0]
-        return x0 + x0 + x0 + x0
 
     @property
     def yaw_rate_deg_s(self) -> float:
@@ -307,6 +302,7 @@ class FloatVehicle:
         self.x = x0, x1, x2 = (a00 * x0 + a01 * x1 + a02 * x2 + b0 * u,  # x_k+1 = Ad x_k + Bd u_k (ZOH)
                                a10 * x0 + a11 * x1 + a12 * x2 + b1 * u,
                                a20 * x0 + a21 * x1 + a22 * x2 + b2 * u)
+        self.yaw_deg = x0 + x0 + x0 + x0
         self.steps += 1
         if self._ideal:  # the IMU reports C x_k+1, summed over the four channels
             c00, c01, c02, c10, c11, c12 = self._c
