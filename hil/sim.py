@@ -157,7 +157,8 @@ def closed_loop(
         limits = wire_limits(limits)
         params = wire_feedback(params)
     t = np.arange(N) * dt_s
-    ref = tuple(np.stack(x, axis=1) for x in zip(*(evaluate(s, t) for s in specs), strict=True))
+    evaluated = {spec: evaluate(spec, t) for spec in dict.fromkeys(specs)}  # each reference once (a Monte Carlo batch
+    ref = tuple(np.stack(x, axis=1) for x in zip(*(evaluated[s] for s in specs), strict=True))  # repeats its own)
     if wire:
         ref = wire_reference(ref)
     kinds = (float, float, float, bool)  # the histories: measured yaw, true yaw, command sent, saturated
