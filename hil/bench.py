@@ -14,6 +14,10 @@ the baseline's own percentiles (p10, p50, p90, p99), so the ratio can be checked
 tick's parts one by one in the same loop (``time.perf_counter``: they are a few microseconds each): decode (both
 frames), law, limits, encode, send. ``realtime`` runs the task on its own deadlines (``run_timer``, autostart, no
 plant: FAILSAFE neutral frames, the summary's lateness histogram) for the given seconds.
+
+``crossover`` (``duav bench --crossover``) times the simulator's closed loop on floats (one vehicle per loop) and on
+arrays (the batch) for batches of B references, each draw its own true plant as in ``duav robustness``: where the
+arrays start to win is where ``hil.sim.FLOAT_BATCH_MAX`` belongs.
 """
 
 from __future__ import annotations
@@ -172,3 +176,44 @@ def run(ticks: int, realtime_s: float, rate_hz: float = 1000.0, progress: Callab
     out = tick_cost(ticks, progress=progress)
     out["realtime"] = realtime(realtime_s, replace(settings, rate_hz=rate_hz)) if realtime_s > 0 else None
     return out
+
+
+CROSSOVER_SIZES = (1, 4, 8, 12, 16, 20, 24, 32, 64)
+
+
+def crossover(sizes: tuple[int, ...] = CROSSOVER_SIZES, laws: tuple[str, ...] | None = None,
+              plants: tuple[str, ...] = ("paper", "realistic"), n_steps: int = 2000, repeats: int = 3,
+              progress: Callable[[float], None] | None = None) -> list[dict[str, object]]:
+    """Per plant, law and batch size B: the seconds per step of the batch on floats and on arrays (the best of
+    ``repeats``, wall clock), and their ratio arrays / floats (above 1: floats win)."""
+    from firmware_py.control.references import REFERENCES
+    from firmware_py.wire.messages import LAW_NAMES
+    from hil.faults import Faults
+    from hil.plant import plant_params
+    from hil.robustness import draw_scales
+    from hil.sim import closed_loop, sim_settings
+
+    rows: list[dict[str, object]] = []
+    cases = [(p, law, b) for p in plants for law in (laws or LAW_NAMES) for b in sizes]
+    for floats in (True, False):  # warm-up: the discretisation's import, the first calls
+        closed_loop(cases[0][1], [REFERENCES["a"]], plant_params("paper"), sim_settings(plant_params("paper")),
+                    n_steps=10, floats=floats)
+    for i, (plant, law, b) in enumerate(cases):
+        params = plant_params(plant)
+        settings = sim_settings(params)
+        specs = [list(REFERENCES.values())[k % len(REFERENCES)] for k in range(b)]
+        scales = draw_scales(b, 0, 0.5)
+        faults = Faults(k_scale=scales[:, 0], q_scale=scales[:, 1], p_scale=scales[:, 2])
+        best = {}
+        for floats in (True, False):
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                closed_loop(law, specs, params, settings, n_steps=n_steps, faults=faults, floats=floats)
+                times.append(time.perf_counter() - t0)
+            best[floats] = min(times) / n_steps
+        rows.append({"plant": plant, "law": law, "batch": b, "floats_us_per_step": best[True] * 1e6,
+                     "arrays_us_per_step": best[False] * 1e6, "arrays_over_floats": best[False] / best[True]})
+        if progress is not None:
+            progress((i + 1) / len(cases))
+    return rows

@@ -26,13 +26,39 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                    help="rate of the real-time run (default: 1000)")
     p.add_argument("--config", metavar="FILE.toml", help="controller configuration for the real-time run (real-time "
                    "keys: sched_fifo_priority, cpu_affinity, mlockall)")
+    p.add_argument("--crossover", action="store_true",
+                   help="instead: time the simulator's closed loop on floats (one vehicle per loop) against arrays "
+                   "(the batch) for batches of 1 to 64 references, each law and plant (where the arrays win)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_do_bench)
+
+
+def _do_crossover(as_json: bool) -> int:
+    import json
+
+    from hil import bench
+    from hil.progress import Progress
+
+    rows = bench.crossover(progress=Progress(sys.stderr if not as_json or sys.stderr.isatty() else None,
+                                             "crossover", 1).part(0, "floats against arrays"))
+    if as_json:
+        print(json.dumps({"crossover": rows}))
+        return 0
+    sizes = sorted({r["batch"] for r in rows})  # type: ignore[type-var]
+    print("simulator closed loop, arrays / floats per step of a batch of B (above 1: floats win), wall clock:")
+    print(f"{'plant':9s} {'law':16s} " + " ".join(f"B={b:<4d}" for b in sizes))
+    for plant, law in dict.fromkeys((r["plant"], r["law"]) for r in rows):
+        cells = {r["batch"]: r["arrays_over_floats"] for r in rows if (r["plant"], r["law"]) == (plant, law)}
+        print(f"{plant!s:9s} {law!s:16s} " + " ".join(f"{cells[b]:6.2f}" for b in sizes))  # type: ignore[index]
+    return 0
 
 
 def _do_bench(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
+
+    if args.crossover:
+        return _do_crossover(args.json)
 
     from firmware_py import config
     from hil import bench
