@@ -266,3 +266,13 @@ def test_a_stuck_rudder_runs_on_arrays_and_a_diverging_run_on_floats_is_reported
     unlimited = plant_params("realistic", rudder_limit_deg=math.inf, rudder_rate_limit_deg_s=math.inf)
     diverged = simulate("smc", ["a"], unlimited, duration_s=4.0, faults=Faults(k_scale=-10.0))
     assert diverged[0].diverged  # on floats, through the realistic IMU
+
+
+def test_the_crossover_benchmark_times_both_representations() -> None:
+    """``duav bench --crossover``'s rows (a benchmark: only their shape is checked, never a time)."""
+    from hil import bench
+
+    rows = bench.crossover(sizes=(1, 3), laws=("smc",), plants=("paper",), n_steps=20, repeats=1)
+    assert [(r["plant"], r["law"], r["batch"]) for r in rows] == [("paper", "smc", 1), ("paper", "smc", 3)]
+    assert all(r["floats_us_per_step"] > 0 and r["arrays_us_per_step"] > 0 and r["arrays_over_floats"] > 0
+               for r in rows)
