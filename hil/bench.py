@@ -8,12 +8,18 @@ plant that sends ``YAW_SETPOINT`` and ``YAW_FEEDBACK`` before each tick (the con
 * baseline: the same I/O with the bare libraries: receive both frames, decode each with cantools and check its
   E2E Profile 2 CRC with autosar-e2e; encode one ``RUDDER_CMD`` with cantools, protect it, send it. Nothing else.
 
-Both in thread CPU time (``time.thread_time``), the first 1000 ticks dropped as warm-up. ``parts_us`` times the
+Both in thread CPU time (``time.thread_time``), the first 1000 ticks dropped as warm-up. The ratio is that of the
+two medians; ``ratio_blocks`` gives its spread (the ratio of medians in each block of 1000 ticks), ``baseline_us``
+the baseline's own percentiles (p10, p50, p90, p99), so the ratio can be checked. ``parts_us`` times the
 tick's parts one by one in the same loop (``time.perf_counter``: they are a few microseconds each): decode (both
 frames), law, limits, encode, send. ``realtime`` runs the task on its own deadlines (``run_timer``, autostart, no
 plant: FAILSAFE neutral frames, the summary's lateness histogram) for the given seconds. ``sysid`` compares the tick
 with a system-identification excitation running (a chirp) against the same tick without one, two controllers
 alternating in one loop on the same frames.
+
+``crossover`` (``duav bench --crossover``) times the simulator's closed loop on floats (one vehicle per loop) and on
+arrays (the batch) for batches of B references, each draw its own true plant as in ``duav robustness``: where the
+arrays start to win is where ``hil.sim.FLOAT_BATCH_MAX`` belongs.
 """
 
 from __future__ import annotations
@@ -43,12 +49,25 @@ from firmware_py.wire.messages import (
 )
 
 WARM_UP = 1000
+BASELINE = ("receive YAW_SETPOINT and YAW_FEEDBACK, cantools-decode both and check their P02 CRC with autosar-e2e; "
+            "cantools-encode, protect and send one RUDDER_CMD")
 VALID = FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID
+
+
+BLOCK = 1000  # ticks per block of the ratio's spread
 
 
 def _p(values: list[float]) -> dict[str, float]:
     a = np.asarray(values)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
+    return {f"p{q}": float(np.percentile(a, q)) for q in (50, 99, 10, 90)}
+
+
+def _block_ratios(tick_us: list[float], base_us: list[float]) -> dict[str, float]:
+    """The ratio of medians in each block of ``BLOCK`` ticks: how much it moves within the run (min, median, max)."""
+    t, b = np.asarray(tick_us), np.asarray(base_us)
+    ratios = [np.median(t[k:k + BLOCK]) / np.median(b[k:k + BLOCK]) for k in range(0, len(t) - BLOCK + 1, BLOCK)]
+    return {"min": float(np.min(ratios)), "p50": float(np.median(ratios)), "max": float(np.max(ratios)),
+            "blocks": len(ratios)}
 
 
 class _Baseline:
@@ -138,8 +157,8 @@ def tick_cost(ticks: int = 20000, settings: config.ControllerSettings | None = N
     base.close()
     tick, baseline = _p(tick_us[WARM_UP:]), _p(base_us[WARM_UP:])
     return {"ticks": ticks, "state": state, "tick_us": tick, "baseline_us": baseline,
-            "ratio": tick["p50"] / baseline["p50"],
-            "parts_us": {k: float(np.median(v[WARM_UP:])) for k, v in parts.items()}}
+            "ratio": tick["p50"] / baseline["p50"], "ratio_blocks": _block_ratios(tick_us[WARM_UP:], base_us[WARM_UP:]),
+            "baseline": BASELINE, "parts_us": {k: float(np.median(v[WARM_UP:])) for k, v in parts.items()}}
 
 
 def sysid_cost(ticks: int = 20000, signal: str = "chirp",
@@ -203,3 +222,44 @@ def run(ticks: int, realtime_s: float, rate_hz: float = 1000.0, progress: Callab
     out["sysid"] = sysid_cost(ticks)
     out["realtime"] = realtime(realtime_s, replace(settings, rate_hz=rate_hz)) if realtime_s > 0 else None
     return out
+
+
+CROSSOVER_SIZES = (1, 4, 8, 12, 16, 20, 24, 32, 64)
+
+
+def crossover(sizes: tuple[int, ...] = CROSSOVER_SIZES, laws: tuple[str, ...] | None = None,
+              plants: tuple[str, ...] = ("paper", "realistic"), n_steps: int = 2000, repeats: int = 3,
+              progress: Callable[[float], None] | None = None) -> list[dict[str, object]]:
+    """Per plant, law and batch size B: the seconds per step of the batch on floats and on arrays (the best of
+    ``repeats``, wall clock), and their ratio arrays / floats (above 1: floats win)."""
+    from firmware_py.control.references import REFERENCES
+    from firmware_py.wire.messages import LAW_NAMES
+    from hil.faults import Faults
+    from hil.plant import plant_params
+    from hil.robustness import draw_scales
+    from hil.sim import closed_loop, sim_settings
+
+    rows: list[dict[str, object]] = []
+    cases = [(p, law, b) for p in plants for law in (laws or LAW_NAMES) for b in sizes]
+    for floats in (True, False):  # warm-up: the discretisation's import, the first calls
+        closed_loop(cases[0][1], [REFERENCES["a"]], plant_params("paper"), sim_settings(plant_params("paper")),
+                    n_steps=10, floats=floats)
+    for i, (plant, law, b) in enumerate(cases):
+        params = plant_params(plant)
+        settings = sim_settings(params)
+        specs = [list(REFERENCES.values())[k % len(REFERENCES)] for k in range(b)]
+        scales = draw_scales(b, 0, 0.5)
+        faults = Faults(k_scale=scales[:, 0], q_scale=scales[:, 1], p_scale=scales[:, 2])
+        best = {}
+        for floats in (True, False):
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                closed_loop(law, specs, params, settings, n_steps=n_steps, faults=faults, floats=floats)
+                times.append(time.perf_counter() - t0)
+            best[floats] = min(times) / n_steps
+        rows.append({"plant": plant, "law": law, "batch": b, "floats_us_per_step": best[True] * 1e6,
+                     "arrays_us_per_step": best[False] * 1e6, "arrays_over_floats": best[False] / best[True]})
+        if progress is not None:
+            progress((i + 1) / len(cases))
+    return rows

@@ -21,13 +21,14 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_py.config import ControllerSettings
+from firmware_py.control.laws import ControlLaw
 from firmware_py.control.limits import RudderLimits, limit_rudder
 from firmware_py.control.quantise import quantise
 from firmware_py.control.references import ReferenceSpec, evaluate, get_reference
 from firmware_py.wire import dbc
 from hil import metrics as metrics_mod
 from hil.faults import Faults
-from hil.plant import N_RUDDERS, PlantParams, YawPlant, wire_feedback
+from hil.plant import N_RUDDERS, FloatVehicle, PlantParams, YawPlant, imu_noise, wire_feedback
 
 DIVERGED_YAW_DEG = 1.0e6  # a run whose |yaw| passes this is reported as diverged
 RUDDER_SIGNAL = ("RUDDER_CMD", "RUDDER_1")
@@ -94,6 +95,48 @@ class Trajectories:
                 np.max(np.abs(np.nan_to_num(self.yaw_true_deg, nan=math.inf)), axis=0) > DIVERGED_YAW_DEG)
 
 
+# The representation is chosen by the batch: below this many vehicles Python floats, one vehicle per loop, beat
+# numpy arrays of the batch (a step of the batch costs a few dozen numpy calls of about a microsecond each, nearly
+# whatever its size; a vehicle on floats 3-9 us a step); from it on, the arrays. Measured crossover: 12 to 24
+# vehicles depending on the law and the plant (README, "Benchmarks").
+FLOAT_BATCH_MAX = 16
+
+
+def on_floats(batch: int, faults: Faults = Faults()) -> bool:
+    """Whether a batch of ``batch`` vehicles runs on floats: small, and no stuck rudder (the four channels alike)."""
+    return batch < FLOAT_BATCH_MAX and faults.stuck_rudder is None
+
+
+def _loop(ctrl: ControlLaw, plant: YawPlant | FloatVehicle, limits: RudderLimits, ref: tuple, sent: object,
+          sat: object, dt_s: float, progress: Callable[[int], None] | None,
+          excitation: Sequence[object] | None = None) -> tuple[list, list, list, list, list]:
+    """The closed loop, written once: on floats (one vehicle, ``FloatVehicle``) or on arrays (the batch's rows,
+    ``YawPlant``). Per sample k: measurement y_k and reference r_k into the law with the command sent at k - 1, the
+    excitation e_k added to its raw command (as the controller adds it); the limits give the command u_k sent at k,
+    held by the plant on all four rudders for one sample."""
+    ref_yaw, ref_rate, ref_acc = ref
+    n = len(ref_yaw)
+    y_meas, r_meas, y_true, u_hist, sat_hist = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n, [False] * n
+    every = max(1, n // 20)
+    law, hold = ctrl.step, plant.step_alike
+    yaw, rate = plant.measurement
+    for start in range(0, n, every):  # (in 20 parts, for the progress bar)
+        for k in range(start, min(start + every, n)):
+            y_meas[k] = yaw
+            r_meas[k] = rate
+            y_true[k] = plant.yaw_deg
+            raw = law(yaw, rate, ref_yaw[k], ref_rate[k], ref_acc[k], sent, sat)
+            if excitation is not None:
+                raw = raw + excitation[k]
+            sent, sat = limit_rudder(raw, sent, limits, dt_s)
+            u_hist[k] = sent
+            sat_hist[k] = sat
+            yaw, rate = hold(sent)
+        if progress is not None:
+            progress(start)
+    return y_meas, r_meas, y_true, u_hist, sat_hist
+
+
 def closed_loop(
     law: str,
     specs: Sequence[ReferenceSpec],
@@ -105,46 +148,61 @@ def closed_loop(
     wire: bool = False,
     faults: Faults = Faults(),
     progress: Callable[[float], None] | None = None,
+    floats: bool | None = None,
     excitation_deg: npt.NDArray[np.float64] | None = None,
 ) -> Trajectories:
     """``law`` on the batch of references ``specs`` for ``n_steps`` samples (faults may carry one value per run).
 
     ``excitation_deg`` (shape (N,) or (N, B)) is added to the law's raw command before the limits, as the
-    controller adds a system-identification excitation (``firmware_py.controller``)."""
+    controller adds a system-identification excitation (``firmware_py.controller``).
+
+    A small batch runs on Python floats, one vehicle after the other (``FloatVehicle``, the IMU noise drawn for the
+    batch as the arrays would draw it); a large one on numpy arrays of the batch (``YawPlant``): ``on_floats``
+    chooses, unless ``floats`` says which. The law (``settings.make_law``) and the limits are the same code either
+    way.
+    """
     N, B = n_steps, len(specs)
     limits = settings.rudder_limits()
     if wire:
         limits = wire_limits(limits)
-    plant = YawPlant(wire_feedback(params) if wire else params, dt_s, batch_shape=(B,), faults=faults)
-    ctrl = settings.make_law(law, dt_s)
+        params = wire_feedback(params)
     t = np.arange(N) * dt_s
-    ref = tuple(np.stack(x, axis=1) for x in zip(*(evaluate(s, t) for s in specs), strict=True))
+    evaluated = {spec: evaluate(spec, t) for spec in dict.fromkeys(specs)}  # each reference once (a Monte Carlo batch
+    ref = tuple(np.stack(x, axis=1) for x in zip(*(evaluated[s] for s in specs), strict=True))  # repeats its own)
     if wire:
         ref = wire_reference(ref)
-    ref_yaw, ref_rate, ref_acc = ref
-    y_meas, y_true, u_hist, r_meas = np.empty((N, B)), np.empty((N, B)), np.empty((N, B)), np.empty((N, B))
-    sat_hist = np.empty((N, B), dtype=bool)
-    every = max(1, N // 20)
-    sent = np.zeros(B)  # one channel's command, sent on all four rudders
-    sat = np.zeros(B, dtype=bool)
+    kinds = (float, float, float, float, bool)  # the histories: measured yaw and rate, true yaw, command, saturated
+    excite = None if excitation_deg is None else np.broadcast_to(
+        np.asarray(excitation_deg, dtype=float).reshape(N, -1), (N, B))
     with np.errstate(all="ignore"):
-        yaw, rate = plant.measurement
-        for k in range(N):
-            y_meas[k] = yaw
-            r_meas[k] = rate
-            y_true[k] = plant.yaw_deg
-            raw = ctrl.step(yaw, rate, ref_yaw[k], ref_rate[k], ref_acc[k], sent, sat)
-            if excitation_deg is not None:
-                raw = raw + excitation_deg[k]
-            sent, sat = limit_rudder(raw, sent, limits, dt_s)
-            u_hist[k] = sent
-            sat_hist[k] = sat
-            yaw, rate = plant.step(sent[:, None].repeat(N_RUDDERS, axis=1))
-            if progress is not None and k % every == 0:
-                progress(k / N)
+        if on_floats(B, faults) if floats is None else floats:
+            scales = np.broadcast_arrays(faults.k_scale, faults.q_scale, faults.p_scale, np.zeros(B))[:3]
+            noise = imu_noise(params, N + 1, B)
+            runs = []
+            for b in range(B):
+                vehicle = FloatVehicle(params, dt_s, replace(faults, k_scale=float(scales[0][b]),
+                                                              q_scale=float(scales[1][b]), p_scale=float(scales[2][b])),
+                                       noise=tuple(None if n is None else n[b] for n in noise))  # type: ignore
+
+                def part(k: int, b: int = b) -> None:
+                    if progress is not None:
+                        progress((b * N + k) / (B * N))
+                runs.append(_loop(settings.make_law(law, dt_s), vehicle, limits, tuple(x[:, b].tolist() for x in ref),
+                                  0.0, False, dt_s, part, None if excite is None else excite[:, b].tolist()))
+            histories = [np.stack([np.fromiter(run[i], kind, N) for run in runs], axis=1)
+                         for i, kind in enumerate(kinds)]
+        else:
+            plant = YawPlant(params, dt_s, batch_shape=(B,), faults=faults)
+
+            def whole(k: int) -> None:
+                if progress is not None:
+                    progress(k / N)
+            run = _loop(settings.make_law(law, dt_s), plant, limits, ref, np.zeros(B), np.zeros(B, dtype=bool), dt_s,
+                        whole, excite)
+            histories = [np.array(rows, dtype=kind).reshape(N, B) for rows, kind in zip(run, kinds, strict=True)]
     if progress is not None:
         progress(1.0)
-    return Trajectories(t, ref_yaw, y_meas, r_meas, y_true, u_hist, sat_hist)
+    return Trajectories(t, ref[0], *histories)
 
 
 def simulate(

@@ -27,16 +27,43 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                    help="rate of the real-time run (default: 1000)")
     p.add_argument("--config", metavar="FILE.toml", help="controller configuration for the real-time run (real-time "
                    "keys: sched_fifo_priority, cpu_affinity, mlockall)")
+    p.add_argument("--crossover", action="store_true",
+                   help="instead: time the simulator's closed loop on floats (one vehicle per loop) against arrays "
+                   "(the batch) for batches of 1 to 64 references, each law and plant (where the arrays win)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_do_bench)
+
+
+def _do_crossover(as_json: bool) -> int:
+    import json
+
+    from hil import bench
+    from hil.progress import Progress
+
+    rows = bench.crossover(progress=Progress(sys.stderr if not as_json or sys.stderr.isatty() else None,
+                                             "crossover", 1).part(0, "floats against arrays"))
+    if as_json:
+        print(json.dumps({"crossover": rows}))
+        return 0
+    sizes = sorted({r["batch"] for r in rows})  # type: ignore[type-var]
+    print("simulator closed loop, arrays / floats per step of a batch of B (above 1: floats win), wall clock:")
+    print(f"{'plant':9s} {'law':16s} " + " ".join(f"B={b:<4d}" for b in sizes))
+    for plant, law in dict.fromkeys((r["plant"], r["law"]) for r in rows):
+        cells = {r["batch"]: r["arrays_over_floats"] for r in rows if (r["plant"], r["law"]) == (plant, law)}
+        print(f"{plant!s:9s} {law!s:16s} " + " ".join(f"{cells[b]:6.2f}" for b in sizes))  # type: ignore[index]
+    return 0
 
 
 def _do_bench(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
+    if args.crossover:
+        return _do_crossover(args.json)
+
     from firmware_py import config
     from hil import bench
+    from hil.bench import BLOCK
     from hil.progress import Progress
 
     settings = config.build(Path(args.config) if args.config else None)
@@ -56,10 +83,14 @@ def _do_bench(args: argparse.Namespace) -> int:
         print(json.dumps(result))
         return 0
     t, b, parts = result["tick_us"], result["baseline_us"], result["parts_us"]
-    print(f"{result['ticks']} ticks on the virtual bus (state {result['state']}), thread CPU time:")
-    print(f"  tick      p50 {t['p50']:7.1f} us  p99 {t['p99']:7.1f} us")  # type: ignore[index]
-    print(f"  baseline  p50 {b['p50']:7.1f} us  p99 {b['p99']:7.1f} us   (the same I/O, bare libraries)")  # type: ignore
-    print(f"  ratio of medians {result['ratio']:.2f}")
+    r = result["ratio_blocks"]
+    print(f"{result['ticks']} ticks on the virtual bus (state {result['state']}), thread CPU time, interleaved:")
+    for name, x in (("tick", t), ("baseline", b)):
+        print(f"  {name:8s}  p50 {x['p50']:7.1f} us  (p10 {x['p10']:.1f}, p90 {x['p90']:.1f}, "  # type: ignore[index]
+              f"p99 {x['p99']:.1f} us)")  # type: ignore[index]
+    print(f"  baseline: {result['baseline']} (bare python-can, cantools, autosar-e2e)")
+    print(f"  ratio of medians {result['ratio']:.2f} (per block of {BLOCK} ticks: min {r['min']:.2f}, "  # type: ignore
+          f"median {r['p50']:.2f}, max {r['max']:.2f})")  # type: ignore[index]
     print("  parts p50: " + ", ".join(f"{k} {v:.1f} us" for k, v in parts.items()))  # type: ignore[union-attr]
     sy = result["sysid"]
     print(f"  with a {sy['signal']} excitation running ({sy['ticks_with_excitation']} ticks; two controllers "  # type: ignore[index]
