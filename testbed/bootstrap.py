@@ -3,7 +3,9 @@
 ``python3 -m testbed demo``  installs the project, then runs the HIL demo: ``duav hil``, the paper's
                                    TDE-ISMC beside tde-ismc-smooth on the realistic plant, on vcan0 where the
                                    kernel has vcan, else on the embedded virtual bus (lockstep).
-``python3 -m testbed test``  installs the project with its test extras, runs every host test, then
+``python3 -m testbed test``  installs the project with its test extras, runs every host test, then the
+                                   systemd phase (``testbed.systemd_runner``: the deploy under this
+                                   machine's systemd as PID 1 in a virtme-ng VM, one test per step), then
                                    every ``vcan`` test on a real vcan0 (natively, or inside one virtme-ng
                                    VM boot, installing qemu, a Debian kernel, can-utils and virtme-ng),
                                    and ends with one line ``N passed, N failed, N skipped``.
@@ -118,6 +120,12 @@ def test(args: argparse.Namespace) -> int:
     phases["host_tests_s"] = time.monotonic() - t0
     for k, v in host.items():
         totals[k] = totals.get(k, 0) + v
+    t0 = time.monotonic()
+    systemd_code, systemd = run_pytest([sys.executable, "-m", "testbed.systemd_runner", "--timeout",
+                                        str(args.systemd_timeout)])
+    phases["systemd_s"] = time.monotonic() - t0
+    for k, v in systemd.items():
+        totals[k] = totals.get(k, 0) + v
     runner = [sys.executable, "-m", "testbed.vcan_runner", "--timeout", str(args.vcan_timeout), "--"]
     t0 = time.monotonic()
     vcan_code, vcan = run_pytest([*runner, sys.executable, "-m", "pytest", "-m", "vcan", "-q", "-s",
@@ -127,21 +135,25 @@ def test(args: argparse.Namespace) -> int:
     for k, v in vcan.items():
         totals[k] = totals.get(k, 0) + v
     failed = totals.get("failed", 0) + totals.get("error", 0) + totals.get("errors", 0)
-    if not vcan:
-        say(f"the vcan tests did not report (runner exit {vcan_code})")
-        failed += 1
-    print(f"host tests: {host}; vcan tests: {vcan}")
+    for phase, counts, code in (("systemd", systemd, systemd_code), ("vcan", vcan, vcan_code)):
+        if not counts:
+            say(f"the {phase} phase did not report (runner exit {code})")
+            failed += 1
+    print(f"host tests: {host}; systemd steps: {systemd}; vcan tests: {vcan}")
     print(phase_line(phases))
     print(f"{totals.get('passed', 0)} passed, {failed} failed, {totals.get('skipped', 0)} skipped")
-    return 0 if host_code == 0 and vcan_code == 0 and failed == 0 else 1
+    return 0 if host_code == 0 and systemd_code == 0 and vcan_code == 0 and failed == 0 else 1
 
 
 def phase_line(phases: dict[str, float]) -> str:
-    """``phases: install 12 s, host tests 80 s, VM boot 20 s, vcan tests 230 s`` (the VM boot is part of the vcan
-    phase when the VM runs it; natively there is none)."""
+    """``phases: install 12 s, host tests 80 s, systemd 400 s, VM boot 20 s, vcan tests 230 s`` (systemd: the whole
+    systemd phase, its VM included; the VM boot is the vcan phase's, part of it when the VM runs it; natively
+    there is none)."""
     boot = phases.get("vm_boot_s")
     vcan = phases.get("vcan_phase_s", 0.0) - (boot or 0.0)
     parts = [f"install {phases.get('install_s', 0):.0f} s", f"host tests {phases.get('host_tests_s', 0):.0f} s"]
+    if "systemd_s" in phases:
+        parts.append(f"systemd {phases['systemd_s']:.0f} s")
     parts += [f"VM boot {boot:.0f} s"] if boot is not None else ["VM boot - (vcan0 native)"]
     parts.append(f"vcan tests {vcan:.0f} s")
     return "phases: " + ", ".join(parts)
@@ -174,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("test", help="install and run every test (host, then vcan natively or in a VM)")
     t.add_argument("--vcan-timeout", type=float, default=2400, help="limit of the vcan run incl. VM boot [s]")
+    t.add_argument("--systemd-timeout", type=float, default=1500, help="limit of the systemd phase's VM [s]")
     t.set_defaults(func=test)
     d = sub.add_parser("demo", help="install and run the HIL demo")
     d.add_argument("--reference", default="c", choices=("a", "b", "c", "d"), help="reference (default: c)")

@@ -56,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE.toml", help="TOML configuration file")
     p.add_argument("--check-config", metavar="FILE.toml", help="check FILE (with the flags given), print the "
                    "effective settings with their units and exit: 0 if valid, 2 naming the key and its range if not")
+    p.add_argument("--check-install", action="store_true", help="check that deploy/duav-controller.service can run "
+                   "this interpreter (not under /home, /root or /run/user, which its ProtectHome= hides) and exit: 0 "
+                   "if so, 1 naming the path if not; with --check-config FILE, check FILE too")
     p.add_argument("--print-config", action="store_true", help="print the commented configuration file (every "
                    "key with its unit, range and default) and exit")
     p.add_argument("--verbose", action="store_true", help="debug logging")
@@ -66,7 +69,7 @@ def _do_controller(args: argparse.Namespace) -> int:
     import logging
     from pathlib import Path
 
-    from firmware_py import config, realtime
+    from firmware_py import config, installcheck, realtime
     from firmware_py.endpoint import install_stop_handlers
     from firmware_py.node import ControllerNode
     from firmware_py.sdnotify import Notifier
@@ -74,6 +77,13 @@ def _do_controller(args: argparse.Namespace) -> int:
     if args.print_config:
         sys.stdout.write(config.render_toml())
         return 0
+    if args.check_install:
+        if (problem := installcheck.problem()) is not None:
+            print(f"duav controller: error: {problem}", file=sys.stderr)
+            return 1
+        print(f"install: {installcheck.summary()}")
+        if not args.check_config:
+            return 0
     file = args.check_config or args.config
     settings = config.build(
         Path(file) if file else None,

@@ -46,6 +46,9 @@ def test_phase_line() -> None:
     assert phase_line({"install_s": 12.2, "host_tests_s": 80.4, "vm_boot_s": 20.0, "vcan_phase_s": 250.0}) == (
         "phases: install 12 s, host tests 80 s, VM boot 20 s, vcan tests 230 s")
     assert "VM boot - (vcan0 native)" in phase_line({"vcan_phase_s": 100.0})
+    with_systemd = {"install_s": 4, "host_tests_s": 123, "systemd_s": 401.4, "vm_boot_s": 16, "vcan_phase_s": 230}
+    assert phase_line(with_systemd) == (
+        "phases: install 4 s, host tests 123 s, systemd 401 s, VM boot 16 s, vcan tests 214 s")
 
 
 def test_the_lock_pins_every_dependency_of_the_project() -> None:

@@ -254,3 +254,37 @@ def test_check_config_on_the_shipped_file_and_on_a_bad_one(tmp_path: Path) -> No
                         capture_output=True, text=True, cwd=REPO, timeout=60)
     assert no.returncode == 2 and "[controller] rate_hz = -5" in no.stderr and "[1, 10000] Hz" in no.stderr
     assert "Traceback" not in no.stderr and no.stdout == ""
+
+
+#: systemd-analyze security's exposure level (0 = fully locked down, 10 = exposed) the unit must not exceed
+EXPOSURE_LIMIT = 2.0
+EXPOSURE = re.compile(r"Overall exposure level for \S+: (\d+\.\d+) ")
+
+
+def exposure(path: Path) -> tuple[float, int]:
+    """``systemd-analyze security --offline=true`` of a unit file (systemd 252 reviews the file itself, no running
+    manager needed): its overall exposure level, and the exit status with ``--threshold`` at EXPOSURE_LIMIT."""
+    proc = subprocess.run([SYSTEMD_ANALYZE, "security", "--offline=true", f"--threshold={EXPOSURE_LIMIT * 10:.0f}",
+                           "--no-pager", str(path)], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "SYSTEMD_LOG_COLOR": "0", "SYSTEMD_COLORS": "0"})
+    found = EXPOSURE.search(proc.stdout + proc.stderr)
+    assert found, f"no exposure level in systemd-analyze's output (exit {proc.returncode}):\n{proc.stdout[-800:]}"
+    return float(found.group(1)), proc.returncode
+
+
+def test_exposure_stays_at_most_two_and_is_the_one_the_readme_records() -> None:
+    _require(SYSTEMD_ANALYZE)
+    score, status = exposure(UNIT)
+    assert score <= EXPOSURE_LIMIT and status == 0, f"exposure {score} (limit {EXPOSURE_LIMIT}, exit {status})"
+    readme = (REPO / "README.md").read_text()
+    assert f"exposure level **{score}**" in readme, f"the README does not record the exposure level {score}"
+
+
+def test_exposure_check_sees_a_weaker_unit(tmp_path: Path) -> None:
+    """Without the file-system, device, system-call and address-family restrictions the same check fails."""
+    _require(SYSTEMD_ANALYZE)
+    weak = tmp_path / UNIT.name
+    dropped = ("ProtectSystem=", "ProtectHome=", "PrivateDevices=", "SystemCallFilter=", "RestrictAddressFamilies=")
+    weak.write_text("\n".join(line for line in UNIT.read_text().splitlines() if not line.startswith(dropped)) + "\n")
+    score, status = exposure(weak)
+    assert score > EXPOSURE_LIMIT and status != 0, f"exposure {score}, exit {status}"
