@@ -187,16 +187,17 @@ def _check(argv: list[str], what: str, **kwargs: object) -> None:
         raise RunnerError(f"{what} failed ({res.returncode}): {(res.stdout + res.stderr).strip()[-1500:]}")
 
 
-def build_venv(scratch: Path, wheel: Path) -> Path:
+def build_venv(scratch: Path, wheel: Path, python: str = SYSTEM_PYTHON) -> Path:
     """The README's venv: ``python3 -m venv /opt/duav`` from the system Python, ``/opt/duav/bin/pip install``
     the wheel (pinned by constraints.txt), in a private mount namespace whose /opt is a tmpfs (the host's /opt is
-    not touched), then copied to the share. Returns the copy."""
-    if not Path(SYSTEM_PYTHON).exists():
-        raise RunnerError(f"no {SYSTEM_PYTHON}: apt-get install python3 python3-venv")
+    not touched), then copied to the share. Returns the copy. ``python``: another interpreter instead of the
+    system's, to watch the pitfall the README warns of (one under a home directory: 203/EXEC)."""
+    if not Path(python).exists():
+        raise RunnerError(f"no {python}: apt-get install python3 python3-venv")
     copy = scratch / "opt-duav"
     script = " && ".join([
         "mount -t tmpfs -o mode=0755 tmpfs /opt",
-        f"{SYSTEM_PYTHON} -m venv /opt/duav",
+        f"{python} -m venv /opt/duav",
         f"/opt/duav/bin/pip install -q --disable-pip-version-check -c {ROOT / 'constraints.txt'} {wheel}",
         f"cp -a /opt/duav {copy}",
     ])
@@ -234,7 +235,7 @@ def plant_argv() -> list[str]:
             "--duration", "86400"]
 
 
-def prepare(scratch: Path, unit: Path) -> None:
+def prepare(scratch: Path, unit: Path, python: str = SYSTEM_PYTHON) -> None:
     """Fill the phase's directory: the checkout's copy and its wheel, the venv, the files to install, the guest."""
     t0 = time.monotonic()
     src, dist = scratch / "src", scratch / "dist"
@@ -244,11 +245,11 @@ def prepare(scratch: Path, unit: Path) -> None:
     _check([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(dist), str(src)], "pip wheel",
            timeout=600)
     (wheel,) = dist.glob("duav-*.whl")
-    build_venv(scratch, wheel)
+    build_venv(scratch, wheel, python)
     _check([sys.executable, "-m", "compileall", "-q", str(src / "firmware_py"), str(src / "hil"),
             str(src / "duav.py")], "byte-compiling the plant's copy")
     stage_files(scratch, unit)
-    say(f"prepared {scratch} in {time.monotonic() - t0:.0f} s (wheel {wheel.name}, venv from {SYSTEM_PYTHON})")
+    say(f"prepared {scratch} in {time.monotonic() - t0:.0f} s (wheel {wheel.name}, venv from {python})")
 
 
 def vng_argv(vng: Path, kernel: Path, scratch: Path) -> list[str]:
@@ -325,8 +326,9 @@ class Frame:
     neutral: bool | None  # RUDDER_CMD only: all four rudders at 0
 
 
-def read_journal(path: Path) -> list[tuple[float, str]]:
-    """(time [s], message) of each entry of ``journalctl -o json``."""
+def read_journal(path: Path) -> list[tuple[float, str, str]]:
+    """(time [s], who, message) of each entry of ``journalctl -o json`` (who: its SYSLOG_IDENTIFIER, ``systemd``
+    for PID 1's lines about the unit, ``duav`` for the controller's own output)."""
     entries = []
     if not path.exists():
         return entries
@@ -338,7 +340,8 @@ def read_journal(path: Path) -> list[tuple[float, str]]:
         message = entry.get("MESSAGE")
         if isinstance(message, list):  # journald gives non-UTF-8 text as a byte array
             message = bytes(message).decode("utf-8", "replace")
-        entries.append((int(entry.get("__REALTIME_TIMESTAMP", 0)) / 1e6, str(message)))
+        entries.append((int(entry.get("__REALTIME_TIMESTAMP", 0)) / 1e6, str(entry.get("SYSLOG_IDENTIFIER", "")),
+                        str(message)))
     return entries
 
 
@@ -376,6 +379,8 @@ def _state(p: dict[str, str] | None) -> str:
         return "no snapshot"
     keys = ("ActiveState", "SubState", "Result", "MainPID", "NRestarts", "StatusText")
     text = " ".join(f"{k}={p.get(k, '?')!r}" if k == "StatusText" else f"{k}={p.get(k, '?')}" for k in keys)
+    if p.get("ExecMainStatus", "0") not in ("", "0"):
+        text += f" ExecMainStatus={p['ExecMainStatus']}"
     if "outcome" in p:
         text += f" ({p['outcome']} after {p.get('waited_s', '?')} s)"
     return text
@@ -408,7 +413,14 @@ class Evidence:
 
     def messages(self, step: dict) -> list[str]:
         t0, t1 = self.window(step)
-        return [m for t, m in self.journal if t0 <= t < t1]
+        return [m for t, _, m in self.journal if t0 <= t < t1]
+
+    def said(self, step: dict, n: int = 3) -> str:
+        """The last lines the controller itself wrote in the step (its error, its traceback), and systemd's last."""
+        t0, t1 = self.window(step)
+        own = [m for t, who, m in self.journal if t0 <= t < t1 and who != "systemd" and m.strip()][-n:]
+        pid1 = [m for t, who, m in self.journal if t0 <= t < t1 and who == "systemd"][-1:]
+        return " | ".join([*own, *pid1]) or "(nothing in the journal)"
 
 
 def _find(messages: list[str], pattern: str) -> list[str]:
@@ -471,7 +483,7 @@ def judge_ready(ev: Evidence, step: dict) -> tuple[bool, str]:
     messages = ev.messages(step)
     problems = []
     if not _is_tracking(after):
-        problems.append(f"not READY and TRACKING: {_state(after)}; journal: {_tail(messages)}")
+        problems.append(f"not READY and TRACKING: {_state(after)}; journal: {ev.said(step)}")
     elif after.get("NRestarts") != "0":
         problems.append(f"restarted on its way to READY: {_state(after)}; journal: "
                         f"{_tail(_find(messages, r'duav-controller|Failed|timed out|Watchdog'))}")
@@ -485,10 +497,10 @@ def _judge_restart(ev: Evidence, step: dict, expected: list[tuple[str, str]]) ->
     before, gone, after = (step["snapshots"].get(k) for k in ("before", "gone", "after"))
     messages = ev.messages(step)
     if not before or not guest.running(before) or before.get("MainPID") in (None, "", "0"):
-        return False, f"not running before the signal: {_state(before)}"
+        return False, f"not running before the signal: {_state(before)}; journal: {ev.said(step)}"
     if not gone or gone.get("outcome") != "done":
         return False, (f"MainPID {before.get('MainPID')} was never replaced: {_state(gone)}; journal: "
-                       f"{_tail(messages)}")
+                       f"{ev.said(step)}")
     problems = [f"no {what} in the journal" for what, pattern in expected
                 if not _find(messages, pattern.format(pid=before.get("MainPID")))]
     if after is None or not _is_tracking(after):
@@ -552,7 +564,7 @@ def judge_broken_config(ev: Evidence, step: dict) -> tuple[bool, str]:
     if len(exits) != START_LIMIT_BURST:
         problems.append(f"{len(exits)} starts ended with exit status 2, not {START_LIMIT_BURST}")
     if not errors:
-        problems.append(f"the config's error line {BROKEN_CONFIG_ERROR!r} is not in the journal: {_tail(messages)}")
+        problems.append(f"the config's error line {BROKEN_CONFIG_ERROR!r} is not in the journal: {ev.said(step)}")
     if not _find(messages, r"Start request repeated too quickly"):
         problems.append("no 'Start request repeated too quickly' (the start limit) in the journal")
     return not problems, "; ".join(problems) or (
@@ -579,7 +591,8 @@ def judge(ev: Evidence, why_missing: str = "the guest did not get there") -> lis
 # --------------------------------------------------------------------------- the phase
 
 
-def run_phase(unit: Path, timeout_s: float, out: Path, keep: bool = False) -> tuple[list[Verdict], dict]:
+def run_phase(unit: Path, timeout_s: float, out: Path, keep: bool = False,
+              python: str = SYSTEM_PYTHON) -> tuple[list[Verdict], dict]:
     """Prepare, boot, judge; the verdicts and the figures (prepare_s, boot_s, vm_s)."""
     figures: dict[str, float] = {}
     tools = ensure_vm_tooling()
@@ -588,7 +601,7 @@ def run_phase(unit: Path, timeout_s: float, out: Path, keep: bool = False) -> tu
     try:
         scratch.chmod(0o755)
         t0 = time.monotonic()
-        prepare(scratch, unit)
+        prepare(scratch, unit, python)
         figures["prepare_s"] = time.monotonic() - t0
         result = boot(vng_argv(tools.vng, tools.kernel, scratch), scratch, timeout_s)
         figures["vm_s"] = result.total_s
@@ -620,13 +633,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout", type=float, default=1500.0, help="limit of the VM run [s] (default 1500)")
     parser.add_argument("--out", type=Path, default=OUT, help=f"where the evidence goes (default {OUT})")
     parser.add_argument("--keep", action="store_true", help="keep the phase's directory (debugging)")
+    parser.add_argument("--venv-python", default=SYSTEM_PYTHON, metavar="PYTHON",
+                        help=f"make the venv from PYTHON instead of {SYSTEM_PYTHON} (one under a home directory shows "
+                        "the 203/EXEC pitfall: install and ready fail)")
     args = parser.parse_args(argv)
     t0 = time.monotonic()
     if not args.unit.is_file():
         say(f"error: {args.unit}: no such unit file")
         return RUNNER_FAILURE
     try:
-        verdicts, figures = run_phase(args.unit.resolve(), args.timeout, args.out.resolve(), args.keep)
+        verdicts, figures = run_phase(args.unit.resolve(), args.timeout, args.out.resolve(), args.keep,
+                                      args.venv_python)
     except RunnerError as exc:
         say(f"error: {exc}")
         return RUNNER_FAILURE

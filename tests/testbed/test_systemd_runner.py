@@ -116,8 +116,9 @@ def test_the_scratch_directory_is_not_under_tmp() -> None:
 def test_read_journal_takes_byte_array_messages(tmp_path: Path) -> None:
     path = tmp_path / "j.json"
     path.write_text(json.dumps({"__REALTIME_TIMESTAMP": "1500000", "MESSAGE": list(b"caf\xc3\xa9 \xff")}) + "\n"
-                    + "not json\n" + json.dumps({"__REALTIME_TIMESTAMP": "2500000", "MESSAGE": "plain"}) + "\n")
-    assert sr.read_journal(path) == [(1.5, "café \ufffd"), (2.5, "plain")]
+                    + "not json\n" + json.dumps({"__REALTIME_TIMESTAMP": "2500000", "SYSLOG_IDENTIFIER": "duav",
+                                                  "MESSAGE": "plain"}) + "\n")
+    assert sr.read_journal(path) == [(1.5, "", "café \ufffd"), (2.5, "duav", "plain")]
 
 
 # --------------------------------------------------------------------------- judging the evidence
@@ -131,7 +132,8 @@ def trim_evidence(results: Path, dest: Path) -> None:
     shutil.copyfile(results / "steps.json", dest / "steps.json")
     entries = [json.loads(line) for line in (results / "journal-unit.json").read_text().splitlines()]
     (dest / "journal-unit.json").write_text("".join(
-        json.dumps({k: e[k] for k in ("__REALTIME_TIMESTAMP", "MESSAGE") if k in e}) + "\n" for e in entries))
+        json.dumps({k: e[k] for k in ("__REALTIME_TIMESTAMP", "SYSLOG_IDENTIFIER", "MESSAGE") if k in e}) + "\n"
+        for e in entries))
     stop = next(s for s in json.loads((results / "steps.json").read_text()) if s["name"] == "stop")
     keep = []
     for line in (results / "candump.log").read_text().splitlines():
