@@ -24,17 +24,18 @@ and judges each step from systemd's own state (``systemctl show``, the journal) 
 How the guest is driven (the pitfalls of ``vng --systemd`` here: ``--exec`` is never run, none of virtme's
 mounts exist, systemd takes the guest for a container because of the host's ``/.dockerenv`` and so ignores the
 kernel command line): the kernel passes ``SYSTEMD_GENERATOR_PATH=...`` (an unknown ``NAME=value`` parameter) to
-init's environment, and systemd runs the phase's own generator from the host's file system. It writes a tmpfs
-for /tmp and /var/tmp (before any ``PrivateTmp=`` service), the 9p mount of the phase's directory (a
-``-virtfs`` share of its own, read-write: never the host's /tmp) and the test's unit, and makes the test's
-target the default one (nothing of multi-user.target starts). The guest half (``testbed/systemd_guest.py``)
-overlays /etc and mounts /opt in the guest's memory, takes the steps and writes the evidence to the share; the
-unit's ``SuccessAction=``/``FailureAction=`` power the guest off. The venv is made on the host, in a private
-mount namespace whose /opt is a tmpfs, with the README's own commands (``python3 -m venv /opt/duav``,
-``/opt/duav/bin/pip install``: the guest has no network, and pip under TCG would take minutes), then copied to
-the share; the guest binds it at /opt/duav. Nothing stays on the host: the phase's directory (under
-``~/.cache/duav-systemd``, visible to the guest's PID 1 where /tmp is not) is removed, the evidence is copied to
-``out/systemd/``.
+init's environment, and systemd runs the phase's own generator, alone, from the host's file system (the host's
+SysV, getty and fstab generators would only cost boot time under TCG). It writes a tmpfs for /tmp and /var/tmp
+(before any ``PrivateTmp=`` service), the 9p mount of the phase's directory (a ``-virtfs`` share of its own,
+read-write: never the host's /tmp) and the test's unit, and makes the test's target the default one (nothing of
+multi-user.target starts). The guest half (``testbed/systemd_guest.py``) overlays /etc with a tmpfs, mounts a
+tmpfs on /opt and the venv at /opt/duav (a second, read-only export), takes the steps and writes the evidence to
+the share; the test unit's ``SuccessAction=``/``FailureAction=`` power the guest off. The venv is made on the
+host, in a private mount namespace whose /opt is a tmpfs, with the README's own commands (``/usr/bin/python3 -m
+venv /opt/duav``, ``/opt/duav/bin/pip install``: the guest has no network, and pip under TCG would take minutes),
+then copied into the phase's directory. Nothing stays on the host: the phase's directory (under
+``~/.cache/duav-systemd``, visible to the guest's PID 1 where /tmp is not; virtme-ng's own per-run directory goes
+into it too) is removed, the evidence is copied to ``out/systemd/``.
 
 Emulator allowances come from the test's drop-in (``EMULATOR_DROPIN``), never from the unit under test; the rate
 (50 Hz, the highest the TCG guest sustains) and the feedback timeout (5 periods) from the test's config.

@@ -10,6 +10,7 @@ the other steps still pass.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -172,8 +173,6 @@ def only_failure(verdicts: list[sr.Verdict]) -> sr.Verdict:
 
 
 def drop_messages(journal: list[dict], pattern: str) -> None:
-    import re
-
     journal[:] = [e for e in journal if not re.search(pattern, str(e.get("MESSAGE")))]
 
 
