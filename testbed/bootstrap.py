@@ -21,10 +21,13 @@ commit the file once the suite is green with it.
 from __future__ import annotations
 
 import argparse
+import os
 import re
+import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -109,21 +112,72 @@ def run_pytest(argv: list[str], seen: dict[str, float] | None = None) -> tuple[i
     return proc.wait(), counts
 
 
+class Beside:
+    """A command run beside the next ones, its output held back and shown whole when it is collected (so that it
+    does not interleave with theirs); ``collect`` returns its exit status, its tally and how long it ran."""
+
+    def __init__(self, argv: list[str]) -> None:
+        self.log = tempfile.TemporaryFile()  # noqa: SIM115 (open until collect() shows and closes it)
+        self.t0 = time.monotonic()
+        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+        self.elapsed_s = 0.0
+        self.waiter = threading.Thread(target=self._wait, daemon=True)
+        self.waiter.start()
+
+    def _wait(self) -> None:
+        self.proc.wait()
+        self.elapsed_s = time.monotonic() - self.t0
+
+    def collect(self) -> tuple[int, dict[str, int], float]:
+        self.waiter.join()
+        self.log.seek(0)
+        counts: dict[str, int] = {}
+        for raw in self.log:
+            line = raw.decode("utf-8", "replace")
+            sys.stdout.write(line)
+            if (found := tally(line)) is not None:
+                counts = found
+        sys.stdout.flush()
+        self.log.close()
+        return self.proc.returncode, counts, self.elapsed_s
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGINT)  # the runner kills its VM and removes its directory
+            self.proc.wait()
+
+
 def test(args: argparse.Namespace) -> int:
     phases: dict[str, float] = {}
     t0 = time.monotonic()
     pip_install("test,vm", args.latest)
     phases["install_s"] = time.monotonic() - t0
     totals: dict[str, int] = {}
+    systemd_argv = [sys.executable, "-m", "testbed.systemd_runner", "--timeout", str(args.systemd_timeout)]
+    # the systemd phase's VM runs beside the host tests (measured: neither slower, 3 minutes saved), never beside
+    # the vcan tests, whose real-time runs need the guest's CPU
+    beside = None if args.systemd_serial else Beside(systemd_argv)
+    if beside is not None:
+        say("the systemd phase runs beside the host tests (its output follows them)")
+        phases["systemd_beside"] = 1.0
     t0 = time.monotonic()
-    host_code, host = run_pytest([sys.executable, "-m", "pytest", "-m", "not vcan", "-q", "-p", "no:cacheprovider"])
+    try:
+        host_code, host = run_pytest([sys.executable, "-m", "pytest", "-m", "not vcan", "-q",
+                                      "-p", "no:cacheprovider"])
+    except KeyboardInterrupt:
+        if beside is not None:
+            beside.kill()
+        raise
     phases["host_tests_s"] = time.monotonic() - t0
     for k, v in host.items():
         totals[k] = totals.get(k, 0) + v
-    t0 = time.monotonic()
-    systemd_code, systemd = run_pytest([sys.executable, "-m", "testbed.systemd_runner", "--timeout",
-                                        str(args.systemd_timeout)])
-    phases["systemd_s"] = time.monotonic() - t0
+    if beside is not None:
+        systemd_code, systemd, phases["systemd_s"] = beside.collect()
+    else:
+        t0 = time.monotonic()
+        systemd_code, systemd = run_pytest(systemd_argv)
+        phases["systemd_s"] = time.monotonic() - t0
     for k, v in systemd.items():
         totals[k] = totals.get(k, 0) + v
     runner = [sys.executable, "-m", "testbed.vcan_runner", "--timeout", str(args.vcan_timeout), "--"]
@@ -153,7 +207,8 @@ def phase_line(phases: dict[str, float]) -> str:
     vcan = phases.get("vcan_phase_s", 0.0) - (boot or 0.0)
     parts = [f"install {phases.get('install_s', 0):.0f} s", f"host tests {phases.get('host_tests_s', 0):.0f} s"]
     if "systemd_s" in phases:
-        parts.append(f"systemd {phases['systemd_s']:.0f} s")
+        parts.append(f"systemd {phases['systemd_s']:.0f} s" + (" (beside the host tests)"
+                                                               if phases.get("systemd_beside") else ""))
     parts += [f"VM boot {boot:.0f} s"] if boot is not None else ["VM boot - (vcan0 native)"]
     parts.append(f"vcan tests {vcan:.0f} s")
     return "phases: " + ", ".join(parts)
@@ -187,6 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     t = sub.add_parser("test", help="install and run every test (host, then vcan natively or in a VM)")
     t.add_argument("--vcan-timeout", type=float, default=2400, help="limit of the vcan run incl. VM boot [s]")
     t.add_argument("--systemd-timeout", type=float, default=1500, help="limit of the systemd phase's VM [s]")
+    t.add_argument("--systemd-serial", action="store_true",
+                   help="run the systemd phase after the host tests instead of beside them")
     t.set_defaults(func=test)
     d = sub.add_parser("demo", help="install and run the HIL demo")
     d.add_argument("--reference", default="c", choices=("a", "b", "c", "d"), help="reference (default: c)")

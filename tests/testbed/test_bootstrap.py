@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -49,6 +50,23 @@ def test_phase_line() -> None:
     with_systemd = {"install_s": 4, "host_tests_s": 123, "systemd_s": 401.4, "vm_boot_s": 16, "vcan_phase_s": 230}
     assert phase_line(with_systemd) == (
         "phases: install 4 s, host tests 123 s, systemd 401 s, VM boot 16 s, vcan tests 214 s")
+    assert "systemd 401 s (beside the host tests), VM boot" in phase_line({**with_systemd, "systemd_beside": 1.0})
+
+
+def test_a_command_beside_the_host_tests_is_counted_and_timed(capsys: pytest.CaptureFixture[str]) -> None:
+    """Its output is held back until collected, then shown whole; its closing line is tallied; its time is its own
+    run's, not the wait for it."""
+    from testbed.bootstrap import Beside
+
+    beside = Beside([sys.executable, "-c", "import time; print('[systemd] PASSED x: y'); time.sleep(0.3); "
+                     "print('7 passed, 1 failed in 0.3s'); raise SystemExit(1)"])
+    assert capsys.readouterr().out == ""
+    beside.waiter.join()  # it has ended ...
+    time.sleep(0.2)  # ... and is collected later: the time stays its own run's
+    waited = time.monotonic() - beside.t0
+    code, counts, elapsed = beside.collect()
+    assert (code, counts) == (1, {"passed": 7, "failed": 1})
+    assert 0 < elapsed < waited and "[systemd] PASSED x: y" in capsys.readouterr().out
 
 
 def test_the_lock_pins_every_dependency_of_the_project() -> None:
