@@ -48,6 +48,7 @@ Standard library only.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
@@ -624,6 +625,8 @@ def run_phase(unit: Path, timeout_s: float, out: Path, keep: bool = False,
             say(f"kept {scratch}")
         else:
             shutil.rmtree(scratch, ignore_errors=True)
+            with contextlib.suppress(OSError):  # unless another run is using it
+                SCRATCH_ROOT.rmdir()
     return verdicts, figures
 
 
