@@ -92,13 +92,15 @@ START_LIMIT_BURST = 5
 #: The test's allowances for qemu TCG, a drop-in beside the unit under test (never a change of the unit):
 EMULATOR_DROPIN = """\
 # The systemd CI phase's allowances for qemu TCG (testbed/systemd_runner.py), never the shipped unit's.
-# Python runs 17-27x slower in the TCG guest: a start of `duav controller` costs 15-30 s of imports there
-# (about 0.5 s natively), so READY=1 comes after the shipped 30 s often enough to make a first start time out.
+# Python runs 20-150x slower in the TCG guest than natively: from Starting to READY a start of `duav controller`
+# took 9-77 s there (its imports; about 0.5 s natively): two of six first starts measured took longer than the
+# shipped 30 s, as the issue's did.
 [Service]
 TimeoutStartSec=300s
 [Unit]
-# The same imports make five failing starts take 75-150 s: within the shipped 60 s window the start limit
-# would never be reached and a broken controller would be restarted for ever. The burst (5) stays as shipped.
+# The same imports made the five failing starts of a broken config take 37-333 s: within the shipped 60 s window
+# the start limit is reached only on a quiet host, and a broken controller would be restarted for ever.
+# The burst (5) stays as shipped.
 StartLimitIntervalSec=900s
 """
 
@@ -119,7 +121,7 @@ def say(text: str) -> None:
 # --------------------------------------------------------------------------- what the guest gets
 
 
-def test_config(shipped: str) -> str:
+def guest_config(shipped: str) -> str:
     """The shipped ``controller.toml`` as the user edits it ("uncomment only what differs"): ``rate_hz`` at the
     rate the TCG guest sustains, the feedback timeout at five periods of it."""
     edits = {"# rate_hz = 1000.0": f"rate_hz = {RATE_HZ:.1f}",
@@ -220,7 +222,7 @@ def stage_files(scratch: Path, unit: Path) -> None:
     (files / "emulator.conf").write_text(EMULATOR_DROPIN)
     shutil.copyfile(DEPLOY / "80-can0.network", files / "80-can0.network")
     (files / "70-can0-test.netdev").write_text(TEST_NETDEV)
-    (files / "controller.toml").write_text(test_config((DEPLOY / "controller.toml").read_text()))
+    (files / "controller.toml").write_text(guest_config((DEPLOY / "controller.toml").read_text()))
     (files / "broken.toml").write_text(BROKEN_CONFIG)
     shutil.copyfile(Path(guest.__file__), scratch / "guest.py")
     (scratch / "spec.json").write_text(json.dumps({"plant": plant_argv(), "venv_tag": VENV_TAG}))

@@ -30,13 +30,13 @@ DATA = ROOT / "tests" / "data" / "systemd"
 
 
 def test_the_test_config_is_the_shipped_one_with_two_keys_uncommented(tmp_path: Path) -> None:
-    text = sr.test_config((ROOT / "deploy" / "controller.toml").read_text())
+    text = sr.guest_config((ROOT / "deploy" / "controller.toml").read_text())
     path = tmp_path / "controller.toml"
     path.write_text(text)
     assert config.load_toml(path) == {"rate_hz": 50.0, "feedback_timeout_ms": 100.0}
     assert config.build(path) == config.build(None, rate_hz=50.0, feedback_timeout_ms=100.0)
     with pytest.raises(sr.RunnerError, match="rate_hz"):
-        sr.test_config(text)  # nothing left to uncomment
+        sr.guest_config(text)  # nothing left to uncomment
 
 
 def test_the_broken_config_fails_with_the_line_the_journal_must_show(tmp_path: Path) -> None:
