@@ -40,6 +40,8 @@ START_S = 120.0
 READY_S = 420.0
 NOTICE_S = 60.0
 BROKEN_S = 900.0
+#: the unit's StartLimitBurst=
+START_LIMIT_BURST = 5
 
 
 def say(text: str) -> None:
@@ -247,12 +249,17 @@ def run_steps(share: Path, spec: dict, steps: Steps, children: list[subprocess.P
     # -- a controller that cannot start: five starts, then failed
     step = steps.begin("broken-config")
     plant.send_signal(signal.SIGTERM)  # not needed any more: its CPU goes to the five starts
-    step["plant_exit"] = plant.wait(timeout=60)
+    try:
+        step["plant_exit"] = plant.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        plant.kill()
+        step["plant_exit"] = "killed"
     install_file(step, files / "broken.toml", "/etc/duav/controller.toml")
     Steps.cmd(step, ["systemctl", "reset-failed", UNIT])
     Steps.cmd(step, ["systemctl", "start", "--no-block", UNIT])
+    # more restarts than the start limit's burst allows means the limit will never stop it
     step["snapshots"]["after"] = wait_for(lambda p: p.get("ActiveState") == "failed", BROKEN_S,
-                                          hopeless=lambda p: False)
+                                          hopeless=lambda p: int(p.get("NRestarts") or 0) > START_LIMIT_BURST)
     steps.end(step)
 
 

@@ -87,7 +87,7 @@ LAW = "tde-ismc-smooth"
 FEEDBACK_TIMEOUT_MS = 5000 / RATE_HZ
 BROKEN_CONFIG = "[controller]\nrate_hz = -5\n"
 BROKEN_CONFIG_ERROR = "duav controller: error: [controller] rate_hz = -5: allowed range is [1, 10000] Hz"
-START_LIMIT_BURST = 5
+START_LIMIT_BURST = guest.START_LIMIT_BURST
 
 #: The test's allowances for qemu TCG, a drop-in beside the unit under test (never a change of the unit):
 EMULATOR_DROPIN = """\

@@ -285,3 +285,8 @@ def test_steps_the_guest_never_reached_fail_by_name(tmp_path: Path, frames: list
     verdicts = sr.judge(evidence(tmp_path, frames, died), "the guest stopped before this step")
     assert [v.step for v in verdicts if not v.ok] == ["kill", "stop", "broken-config"]
     assert verdicts[-1].line() == "FAILED broken-config: no evidence (the guest stopped before this step)"
+
+
+def test_five_starts_is_the_shipped_start_limit() -> None:
+    unit = (ROOT / "deploy" / guest.UNIT).read_text()
+    assert re.findall(r"^StartLimitBurst=(\d+)$", unit, re.MULTILINE) == [str(sr.START_LIMIT_BURST)]
