@@ -93,7 +93,7 @@ START_LIMIT_BURST = guest.START_LIMIT_BURST
 EMULATOR_DROPIN = """\
 # The systemd CI phase's allowances for qemu TCG (testbed/systemd_runner.py), never the shipped unit's.
 # Python runs 20-150x slower in the TCG guest than natively: from Starting to READY a start of `duav controller`
-# took 9-77 s there (its imports; about 0.5 s natively): two of six first starts measured took longer than the
+# took 9-77 s there (its imports; about 0.5 s natively): three of seven first starts measured took longer than the
 # shipped 30 s, as the issue's did.
 [Service]
 TimeoutStartSec=300s
