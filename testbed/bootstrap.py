@@ -3,7 +3,9 @@
 ``python3 -m testbed demo``  installs the project, then runs the HIL demo: ``duav hil``, the paper's
                                    TDE-ISMC beside tde-ismc-smooth on the realistic plant, on vcan0 where the
                                    kernel has vcan, else on the embedded virtual bus (lockstep).
-``python3 -m testbed test``  installs the project with its test extras, runs every host test, then
+``python3 -m testbed test``  installs the project with its test extras, runs every host test, then the
+                                   systemd phase (``testbed.systemd_runner``: the deploy under this
+                                   machine's systemd as PID 1 in a virtme-ng VM, one test per step), then
                                    every ``vcan`` test on a real vcan0 (natively, or inside one virtme-ng
                                    VM boot, installing qemu, a Debian kernel, can-utils and virtme-ng),
                                    and ends with one line ``N passed, N failed, N skipped``.
@@ -19,10 +21,13 @@ commit the file once the suite is green with it.
 from __future__ import annotations
 
 import argparse
+import os
 import re
+import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -107,16 +112,73 @@ def run_pytest(argv: list[str], seen: dict[str, float] | None = None) -> tuple[i
     return proc.wait(), counts
 
 
+class Beside:
+    """A command run beside the next ones, its output held back and shown whole when it is collected (so that it
+    does not interleave with theirs); ``collect`` returns its exit status, its tally and how long it ran."""
+
+    def __init__(self, argv: list[str]) -> None:
+        self.log = tempfile.TemporaryFile()  # noqa: SIM115 (open until collect() shows and closes it)
+        self.t0 = time.monotonic()
+        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+        self.elapsed_s = 0.0
+        self.waiter = threading.Thread(target=self._wait, daemon=True)
+        self.waiter.start()
+
+    def _wait(self) -> None:
+        self.proc.wait()
+        self.elapsed_s = time.monotonic() - self.t0
+
+    def collect(self) -> tuple[int, dict[str, int], float]:
+        self.waiter.join()
+        self.log.seek(0)
+        counts: dict[str, int] = {}
+        for raw in self.log:
+            line = raw.decode("utf-8", "replace")
+            sys.stdout.write(line)
+            if (found := tally(line)) is not None:
+                counts = found
+        sys.stdout.flush()
+        self.log.close()
+        return self.proc.returncode, counts, self.elapsed_s
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGINT)  # the runner kills its VM and removes its directory
+            self.proc.wait()
+
+
 def test(args: argparse.Namespace) -> int:
     phases: dict[str, float] = {}
     t0 = time.monotonic()
     pip_install("test,vm", args.latest)
     phases["install_s"] = time.monotonic() - t0
     totals: dict[str, int] = {}
+    systemd_argv = [sys.executable, "-m", "testbed.systemd_runner", "--timeout", str(args.systemd_timeout)]
+    # the systemd phase's VM runs beside the host tests (measured: neither slower, 3 minutes saved), never beside
+    # the vcan tests, whose real-time runs need the guest's CPU
+    beside = None if args.systemd_serial else Beside(systemd_argv)
+    if beside is not None:
+        say("the systemd phase runs beside the host tests (its output follows them)")
+        phases["systemd_beside"] = 1.0
     t0 = time.monotonic()
-    host_code, host = run_pytest([sys.executable, "-m", "pytest", "-m", "not vcan", "-q", "-p", "no:cacheprovider"])
+    try:
+        host_code, host = run_pytest([sys.executable, "-m", "pytest", "-m", "not vcan", "-q",
+                                      "-p", "no:cacheprovider"])
+    except KeyboardInterrupt:
+        if beside is not None:
+            beside.kill()
+        raise
     phases["host_tests_s"] = time.monotonic() - t0
     for k, v in host.items():
+        totals[k] = totals.get(k, 0) + v
+    if beside is not None:
+        systemd_code, systemd, phases["systemd_s"] = beside.collect()
+    else:
+        t0 = time.monotonic()
+        systemd_code, systemd = run_pytest(systemd_argv)
+        phases["systemd_s"] = time.monotonic() - t0
+    for k, v in systemd.items():
         totals[k] = totals.get(k, 0) + v
     runner = [sys.executable, "-m", "testbed.vcan_runner", "--timeout", str(args.vcan_timeout), "--"]
     t0 = time.monotonic()
@@ -127,21 +189,26 @@ def test(args: argparse.Namespace) -> int:
     for k, v in vcan.items():
         totals[k] = totals.get(k, 0) + v
     failed = totals.get("failed", 0) + totals.get("error", 0) + totals.get("errors", 0)
-    if not vcan:
-        say(f"the vcan tests did not report (runner exit {vcan_code})")
-        failed += 1
-    print(f"host tests: {host}; vcan tests: {vcan}")
+    for phase, counts, code in (("systemd", systemd, systemd_code), ("vcan", vcan, vcan_code)):
+        if not counts:
+            say(f"the {phase} phase did not report (runner exit {code})")
+            failed += 1
+    print(f"host tests: {host}; systemd steps: {systemd}; vcan tests: {vcan}")
     print(phase_line(phases))
     print(f"{totals.get('passed', 0)} passed, {failed} failed, {totals.get('skipped', 0)} skipped")
-    return 0 if host_code == 0 and vcan_code == 0 and failed == 0 else 1
+    return 0 if host_code == 0 and systemd_code == 0 and vcan_code == 0 and failed == 0 else 1
 
 
 def phase_line(phases: dict[str, float]) -> str:
-    """``phases: install 12 s, host tests 80 s, VM boot 20 s, vcan tests 230 s`` (the VM boot is part of the vcan
-    phase when the VM runs it; natively there is none)."""
+    """``phases: install 12 s, host tests 80 s, systemd 400 s, VM boot 20 s, vcan tests 230 s`` (systemd: the whole
+    systemd phase, its VM included; the VM boot is the vcan phase's, part of it when the VM runs it; natively
+    there is none)."""
     boot = phases.get("vm_boot_s")
     vcan = phases.get("vcan_phase_s", 0.0) - (boot or 0.0)
     parts = [f"install {phases.get('install_s', 0):.0f} s", f"host tests {phases.get('host_tests_s', 0):.0f} s"]
+    if "systemd_s" in phases:
+        parts.append(f"systemd {phases['systemd_s']:.0f} s" + (" (beside the host tests)"
+                                                               if phases.get("systemd_beside") else ""))
     parts += [f"VM boot {boot:.0f} s"] if boot is not None else ["VM boot - (vcan0 native)"]
     parts.append(f"vcan tests {vcan:.0f} s")
     return "phases: " + ", ".join(parts)
@@ -174,6 +241,9 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("test", help="install and run every test (host, then vcan natively or in a VM)")
     t.add_argument("--vcan-timeout", type=float, default=2400, help="limit of the vcan run incl. VM boot [s]")
+    t.add_argument("--systemd-timeout", type=float, default=1500, help="limit of the systemd phase's VM [s]")
+    t.add_argument("--systemd-serial", action="store_true",
+                   help="run the systemd phase after the host tests instead of beside them")
     t.set_defaults(func=test)
     d = sub.add_parser("demo", help="install and run the HIL demo")
     d.add_argument("--reference", default="c", choices=("a", "b", "c", "d"), help="reference (default: c)")
