@@ -26,12 +26,14 @@ from firmware_py.control.laws import (
     TdeIsmc,
     TdeIsmcGains,
     TdeIsmcSmooth,
+    TdePreview,
 )
 from firmware_py.control.limits import RudderLimits
+from firmware_py.control.plan import PlanSettings
 from firmware_py.wire import dbc
 from firmware_py.wire.messages import LAW_NAMES
 
-SECTIONS = ("controller", "realtime", "limits", "gains", "smooth")
+SECTIONS = ("controller", "realtime", "limits", "gains", "smooth", "preview")
 RUDDER_SIGNAL = ("RUDDER_CMD", "RUDDER_1")  # the wire range of every rudder command
 
 
@@ -140,6 +142,17 @@ class ControllerSettings:
                              "slower than the reaching loop (time-scale separation)", low=1.0, high=50.0)
     rho_margin: float = _key(SmoothDesign().rho_margin, "smooth", "|K| r_delta / rho: margin of the reaching law "
                              "against the rudder slew it can count on", low=1.0, high=100.0)
+    # tde-preview's motion plan (firmware_py.control.plan)
+    move_weight: float = _key(PlanSettings().mu, "preview", "mu: how much squared tracking error one degree of "
+                              "rudder travel is worth, relative to the reference's own mean square over delta_max",
+                              low=0.0, high=100.0, low_open=True)
+    plan_margin: float = _key(PlanSettings().margin, "preview", "the plan's command stays within this share of the "
+                              "rudder limit: the feedback's room", low=0.1, high=1.0)
+    plan_block_s: float = _key(PlanSettings().block_s, "preview", "spacing of the plan's command knots (the command "
+                               "ramps between them); a reference period must be a whole number of them", unit="s",
+                               low=0.01, high=1.0)
+    plan_entry_s: float = _key(PlanSettings().entry_s, "preview", "the plan from the state tracking starts in joins "
+                               "the periodic orbit after at least this long", unit="s", low=0.5, high=60.0)
 
     @property
     def period_s(self) -> float:
@@ -162,7 +175,15 @@ class ControllerSettings:
             return TdeIsmcSmooth(model, self.smooth_design(), dt)
         if law == "smc-smooth":
             return SmcSmooth(model, self.smooth_design(), dt)
+        if law == "tde-preview":
+            return TdePreview(model, self.smooth_design(), dt, rudder_rate_limit_deg_s=self.rudder_rate_limit_deg_s,
+                              plan_settings=self.plan_settings())
         raise ValueError(f"unknown law {law!r}: choose one of {', '.join(LAW_NAMES)}")
+
+    def plan_settings(self) -> PlanSettings:
+        """How tde-preview makes its plans."""
+        return replace(PlanSettings(), mu=self.move_weight, margin=self.plan_margin, block_s=self.plan_block_s,
+                       entry_s=self.plan_entry_s)
 
     def rudder_limits(self, resolution_deg: float = 0.0) -> RudderLimits:
         """The configured rudder limits, with a wire quantum (0: none)."""

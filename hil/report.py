@@ -44,6 +44,7 @@ def sweep(
     wire: bool = False,
     dt_s: float = 0.001,
     progress: TextIO | None = None,
+    reference_source: str = "setpoint",
 ) -> SweepResult:
     """Each law on all references with unchanged gains; ``progress`` gets a progress bar (or lines in a log)."""
     t0 = time.perf_counter()
@@ -51,7 +52,7 @@ def sweep(
     bar = Progress(progress, "simulating", len(laws))
     for i, law in enumerate(laws):
         records += simulate(law, references, params, settings, dt_s=dt_s, duration_s=duration_s, wire=wire,
-                            progress=bar.part(i, law))
+                            progress=bar.part(i, law), reference_source=reference_source)
     wall = time.perf_counter() - t0
     return SweepResult(records, wall, sum(len(r.t_s) for r in records))
 

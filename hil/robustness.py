@@ -76,7 +76,7 @@ class Robustness:
 
 def robustness(law: str, plant: str = "realistic", reference: str = "c", *, draws: int = 200, seed: int = 0,
                spread: float = 0.5, settings: ControllerSettings | None = None, dt_s: float = 0.001,
-               progress: Callable[[float], None] | None = None) -> Robustness:
+               progress: Callable[[float], None] | None = None, reference_source: str = "setpoint") -> Robustness:
     """Run ``law`` on ``draws`` true plants around the nominal one; ``settings`` default to the plant's servo limits."""
     if not 0 <= spread < 1:
         raise ValueError(f"spread must be in [0, 1) (a scale must stay positive), got {spread}")
@@ -98,7 +98,7 @@ def robustness(law: str, plant: str = "realistic", reference: str = "c", *, draw
                 progress((start + frac * b) / draws)
         faults = Faults(k_scale=chunk[:, 0], q_scale=chunk[:, 1], p_scale=chunk[:, 2])
         traj = closed_loop(law, [spec] * b, params, settings, n_steps=n, dt_s=dt_s, faults=faults,
-                           progress=chunk_progress)
+                           progress=chunk_progress, reference_source=reference_source)
         with np.errstate(all="ignore"):
             error = traj.yaw_ref_deg - traj.yaw_true_deg
             out = traj.diverged()

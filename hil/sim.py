@@ -9,6 +9,11 @@ the error the controller sees, ``e_k = psi_d,k - y_k`` (what crosses the bus in 
 scores the same), are reported beside them. The two differ where the IMU differs from the vehicle: a sensor lag,
 noise, quantisation, a transport delay. ``wire=True`` applies the CAN resolutions of the DBC exactly as the codec does
 (reference, feedback and command), so ``duav sim --wire`` equals a lockstep HIL run.
+
+``reference_source``: ``setpoint`` (the default) is the flight computer sending the reference as YAW_SETPOINT, one
+sample at a time (on the setpoint grid with ``wire``); ``generated`` is the controller generating it itself (CTRL_CMD
+REFERENCE A-D): exact, and known ahead, which the preview law (``tde-preview``) plans on. The error is scored on the
+reference as it crosses the bus in both (the plant node sends YAW_SETPOINT for scoring either way).
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import numpy.typing as npt
 from firmware_py.config import ControllerSettings
 from firmware_py.control.limits import RudderLimits, limit_rudder
 from firmware_py.control.quantise import quantise
-from firmware_py.control.references import ReferenceSpec, evaluate, get_reference
+from firmware_py.control.references import REFERENCE_SOURCES, ReferenceSpec, evaluate, get_reference
 from firmware_py.wire import dbc
 from hil import metrics as metrics_mod
 from hil.faults import Faults
@@ -104,8 +109,11 @@ def closed_loop(
     wire: bool = False,
     faults: Faults = Faults(),
     progress: Callable[[float], None] | None = None,
+    reference_source: str = "setpoint",
 ) -> Trajectories:
     """``law`` on the batch of references ``specs`` for ``n_steps`` samples (faults may carry one value per run)."""
+    if reference_source not in REFERENCE_SOURCES:
+        raise ValueError(f"reference_source must be one of {', '.join(REFERENCE_SOURCES)}, got {reference_source!r}")
     N, B = n_steps, len(specs)
     limits = settings.rudder_limits()
     if wire:
@@ -113,10 +121,14 @@ def closed_loop(
     plant = YawPlant(wire_feedback(params) if wire else params, dt_s, batch_shape=(B,), faults=faults)
     ctrl = settings.make_law(law, dt_s)
     t = np.arange(N) * dt_s
-    ref = tuple(np.stack(x, axis=1) for x in zip(*(evaluate(s, t) for s in specs), strict=True))
-    if wire:
-        ref = wire_reference(ref)
-    ref_yaw, ref_rate, ref_acc = ref
+    exact = tuple(np.stack(x, axis=1) for x in zip(*(evaluate(s, t) for s in specs), strict=True))
+    scored = wire_reference(exact) if wire else exact  # the reference as YAW_SETPOINT carries it
+    generated = reference_source == "generated"
+    ref_yaw, ref_rate, ref_acc = exact if generated else scored
+    if generated and ctrl.uses_preview:
+        if len({s.name for s in specs}) != 1:
+            raise ValueError(f"{law} plans one reference per batch; simulate() runs each reference alone")
+        ctrl.preview(specs[0])
     y_meas, y_true, u_hist = np.empty((N, B)), np.empty((N, B)), np.empty((N, B))
     sat_hist = np.empty((N, B), dtype=bool)
     every = max(1, N // 20)
@@ -127,7 +139,7 @@ def closed_loop(
         for k in range(N):
             y_meas[k] = yaw
             y_true[k] = plant.yaw_deg
-            raw = ctrl.step(yaw, rate, ref_yaw[k], ref_rate[k], ref_acc[k], sent, sat)
+            raw = ctrl.step(yaw, rate, ref_yaw[k], ref_rate[k], ref_acc[k], sent, sat, t[k] if generated else None)
             sent, sat = limit_rudder(raw, sent, limits, dt_s)
             u_hist[k] = sent
             sat_hist[k] = sat
@@ -136,7 +148,7 @@ def closed_loop(
                 progress(k / N)
     if progress is not None:
         progress(1.0)
-    return Trajectories(t, ref_yaw, y_meas, y_true, u_hist, sat_hist)
+    return Trajectories(t, scored[0], y_meas, y_true, u_hist, sat_hist)
 
 
 def simulate(
@@ -150,6 +162,7 @@ def simulate(
     wire: bool = False,
     faults: Faults = Faults(),
     progress: Callable[[float], None] | None = None,
+    reference_source: str = "setpoint",
 ) -> list[RunRecord]:
     """Run ``law`` on each reference (batched); ``duration_s`` overrides every reference's horizon.
 
@@ -158,8 +171,15 @@ def simulate(
     settings = settings or sim_settings(params)
     specs = [get_reference(r) if isinstance(r, str) else r for r in references]
     n_steps = [round((duration_s if duration_s is not None else s.horizon_s) / dt_s) for s in specs]
+    if reference_source == "generated" and settings.make_law(law, dt_s).uses_preview and len(specs) > 1:
+        out: list[RunRecord] = []  # a plan per reference: one run each
+        for i, spec in enumerate(specs):
+            part = None if progress is None else (lambda f, i=i: progress((i + f) / len(specs)))
+            out += simulate(law, [spec], params, settings, dt_s=dt_s, duration_s=duration_s, wire=wire,
+                            faults=faults, progress=part, reference_source=reference_source)
+        return out
     traj = closed_loop(law, specs, params, settings, n_steps=max(n_steps), dt_s=dt_s, wire=wire, faults=faults,
-                       progress=progress)
+                       progress=progress, reference_source=reference_source)
     out = []
     for b, (spec, n) in enumerate(zip(specs, n_steps, strict=True)):
         yt = traj.yaw_true_deg[:n, b]

@@ -122,6 +122,11 @@ class TdeIsmc:
         self.c_psi_c = model.c_psi * model.c  # C_psi c of eq. (3)
         self.reset()
 
+    uses_preview = False  # the reference's future is of no use to this law (``t_s`` is ignored)
+
+    def preview(self, spec: Any) -> None:
+        """Nothing to plan: eq. (6) reacts to the reference of each sample."""
+
     def reset(self) -> None:
         """Forget the integral and the TDE memory."""
         self.integral_e: Value = 0.0
@@ -134,7 +139,8 @@ class TdeIsmc:
         return self.c_psi_c * (de + g.k_n * e + g.k_i * integral_e)
 
     def step(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
-             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False) -> Value:
+             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False,
+             t_s: Value = None) -> Value:
         """The raw command tau [deg] of this sample; ``tau_prev_deg`` is tau(t - L), the command last sent
         (``saturated_prev``, whether the limits changed it, is for the laws with anti-windup)."""
         m, g, dt = self.model, self.gains, self.dt_s
@@ -167,6 +173,11 @@ class Smc:
         self.model, self.gains, self.dt_s = model, gains, dt_s
         self.c_psi_c = model.c_psi * model.c  # C_psi c of eq. (9)
 
+    uses_preview = False
+
+    def preview(self, spec: Any) -> None:
+        """Nothing to plan: eq. (10) reacts to the reference of each sample."""
+
     def reset(self) -> None:
         """Nothing to forget: eq. (10) has no memory."""
 
@@ -175,7 +186,8 @@ class Smc:
         return self.c_psi_c * (de + self.gains.k_s * e)
 
     def step(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
-             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False) -> Value:
+             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False,
+             t_s: Value = None) -> Value:
         """The raw command tau [deg] of this sample (eq. (10) uses neither ``tau_prev_deg`` nor ``saturated_prev``)."""
         m, g = self.model, self.gains
         Cc = self.c_psi_c
@@ -304,6 +316,11 @@ class _Smooth:
         self.slew_deg = p["r_delta_deg_s"] * dt_s
         self.reset()
 
+    uses_preview = False
+
+    def preview(self, spec: Any) -> None:
+        """Nothing to plan: the smooth laws react to the reference of each sample."""
+
     def reset(self) -> None:
         """Forget everything: the next step starts the filters at its measurement."""
         self.started = False
@@ -375,7 +392,8 @@ class TdeIsmcSmooth(_Smooth):
     """
 
     def step(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
-             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False) -> Value:
+             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False,
+             t_s: Value = None) -> Value:
         """The raw command tau [deg]; ``tau_prev_deg`` was sent last, ``saturated_prev``: the limits changed it."""
         m, dt = self.model, self.dt_s
         K, Cc = m.k, self.c_psi_c
@@ -410,7 +428,8 @@ class SmcSmooth(_Smooth):
     """
 
     def step(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
-             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False) -> Value:
+             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False,
+             t_s: Value = None) -> Value:
         """The raw command tau [deg] (``saturated_prev`` is not used: eq. (10) has no integral)."""
         m = self.model
         Cc = self.c_psi_c
@@ -424,4 +443,121 @@ class SmcSmooth(_Smooth):
         return self._back(delta_raw)
 
 
-ControlLaw = TdeIsmc | Smc | TdeIsmcSmooth | SmcSmooth
+
+# --- the preview law: a motion plan fed forward, the smooth law's loops around it (issue 21) ----------------------
+#
+# When the controller generates the reference (CTRL_CMD REFERENCE A-D) it knows its future. ``firmware_py.control.
+# plan`` turns that into the best nominal command within the servo's limits (a QP once per reference: its periodic
+# orbit, and an entry from the state tracking starts in), which this law feeds forward; it closes its loops on the
+# deviation from the trajectory the plan predicts, with the smooth law's rudder model, TDE and lag inversion, so
+# that what the nominal model gets wrong (K, Q, P off by half) is estimated and cancelled as in tde-ismc-smooth.
+
+
+class TdePreview(_Smooth):
+    """tde-preview: the plan's command fed forward, tracked through the lag inversion; tde-ismc-smooth without one.
+
+    ``preview(spec)`` (the generated reference, or None for SETPOINT) arms the plan; the first step after it plans
+    from the measured state. Per step with a plan, at reference sample n = t / L (psi_p, psi_p', delta_p, tau_p: the
+    plan at n, its states compared d samples back, where the feedback comes from):
+      S1  rudder model       as tde-ismc-smooth
+      S2  TDE on the model   Lambda = c psi''(t-L) - K delta_bar - c (Q psi' + P psi): eq. (5) less what the
+                             nominal model already explains (the plan uses Q and P); Lambda_hat = LP2_{T_lambda}
+      S3  deviation filters  e_hat: complementary filter of psi - psi_p and the integrated rate deviation;
+                             de_f = LP2_{T_omega}(psi' - psi_p')
+      S5  demanded deflection delta_d = delta_p - K^-1 C^-1 C c (w^2 e_hat + 2 w de_f) - K^-1 Lambda_hat   (e'' =
+                             -w^2 e - 2 w e', critically damped, w = lambda / 2; eq. (6)'s K^-1 C^-1 form)
+      S8  deflection limit   delta_d within +-delta_max
+      S9  lag inversion      tau = delta_hat + (tau_p - delta_p) + g (delta_d - delta_hat): the plan's own command
+                             when on plan, corrections reaching the rudder with T_c
+    """
+
+    def __init__(self, model: NominalModel, design: SmoothDesign, dt_s: float, *, rudder_rate_limit_deg_s: float,
+                 plan_settings: Any = None) -> None:
+        from firmware_py.control.plan import PlanSettings  # here: the other laws need no planner
+
+        super().__init__(model, design, dt_s)
+        self.smooth = TdeIsmcSmooth(model, design, dt_s)
+        self.uses_preview = True
+        self.rudder_rate_limit_deg_s = rudder_rate_limit_deg_s
+        self.plan_settings = plan_settings if plan_settings is not None else PlanSettings()
+        self.omega_fb = self.lam / 2.0  # the tracking loop an octave below the reaching loop
+        self.spec: Any = None
+        self.plan: Any = None
+        self._planners: dict[Any, tuple[Any, Any]] = {}  # per reference: its planner and orbit (made once)
+
+    def preview(self, spec: Any) -> None:
+        """The reference the controller generates from now on (a ``ReferenceSpec``), or None: no preview."""
+        self.spec, self.plan = spec, None
+        self.smooth.reset()
+        self.started = False
+
+    def reset(self) -> None:
+        super().reset()
+        self.plan = None
+        if hasattr(self, "smooth"):
+            self.smooth.reset()
+
+    def _orbit(self, spec: Any) -> tuple[Any, Any]:
+        from firmware_py.control.plan import PlanModel, Planner
+        from firmware_py.control.references import evaluate
+
+        if spec not in self._planners:
+            m, dt = self.model, self.dt_s
+            period = round(spec.period_s / dt)
+            r = evaluate(spec, np.arange(period) * dt)[0]
+            planner = Planner(PlanModel(float(np.mean(m.k)), float(np.mean(m.q)), float(np.mean(m.p)),
+                                        self.design.rudder_lag_s, dt), r,
+                              rudder_limit_deg=self.design.rudder_limit_deg,
+                              rudder_rate_limit_deg_s=min(self.rudder_rate_limit_deg_s, 1e9),
+                              settings=self.plan_settings)
+            self._planners[spec] = (planner, planner.orbit())
+        return self._planners[spec]
+
+    def step(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
+             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False,
+             t_s: Value = None) -> Value:
+        """The raw command tau [deg]; ``t_s`` is the reference's time [s] when the controller generates it."""
+        if self.spec is None or t_s is None:
+            return self.smooth.step(yaw_deg, yaw_rate_deg_s, yaw_ref_deg, yaw_rate_ref_deg_s, yaw_acc_ref_deg_s2,
+                                    tau_prev_deg, saturated_prev)
+        m, dt = self.model, self.dt_s
+        K, Cc, c = m.k, self.c_psi_c, m.c
+        n = round(float(np.max(t_s)) / dt)
+        d = self.design.feedback_delay_samples
+        if self.plan is None:
+            planner, orbit = self._orbit(self.spec)
+            start = self._start_plan(planner, orbit, n, yaw_deg, yaw_rate_deg_s, tau_prev_deg)
+            self.plan = start
+        tau_p, _, _, delta_p = self.plan.sample(n)
+        _, psi_p, rate_p, _ = self.plan.sample(max(n - d, self.plan.start))  # the feedback is d samples old
+        e, de = yaw_deg - psi_p, yaw_rate_deg_s - rate_p
+        if not self.started:
+            self._start(yaw_deg, yaw_rate_deg_s, e, de, 0.0, tau_prev_deg)
+        self.delta_hat_hist = [self.delta_hat, *self.delta_hat_hist[:-1]]
+        self.delta_hat = self.delta_hat + self.a_delta * (tau_prev_deg - self.delta_hat)  # S1
+        hist = self.delta_hat_hist
+        delta_bar = 0.5 * (hist[d - 1] + hist[d]) if d >= 1 else 0.5 * (self.delta_hat + hist[0])
+        lam = (c * (yaw_rate_deg_s - self.rate_prev) / dt - K * delta_bar
+               - c * (m.q * yaw_rate_deg_s + m.p * yaw_deg))  # S2, eq. (5) less the nominal model
+        self.rate_prev = yaw_rate_deg_s
+        self.lambda_1 = self.lambda_1 + self.a_lambda * (lam - self.lambda_1)
+        self.lambda_hat = self.lambda_hat + self.a_lambda * (self.lambda_1 - self.lambda_hat)
+        self.e_hat = self.e_hat + 0.5 * dt * (de + self.de_prev) + self.a_psi * (e - self.e_hat)  # S3
+        self.de_prev = de
+        self.de_1 = self.de_1 + self.a_omega * (de - self.de_1)
+        self.de_f = self.de_f + self.a_omega * (self.de_1 - self.de_f)
+        w = self.omega_fb
+        delta_d = (delta_p - Cc * (w * w * self.e_hat + 2.0 * w * self.de_f) / (K * m.c_psi)
+                   - self.lambda_hat / K)  # S5
+        o, limit = self.ops, self.design.rudder_limit_deg
+        delta_d = o.minimum(o.maximum(delta_d, -limit), limit)  # S8
+        return self.delta_hat + (tau_p - delta_p) + self.g * (delta_d - self.delta_hat)  # S9
+
+    def _start_plan(self, planner: Any, orbit: Any, n: int, yaw: Value, rate: Value, tau_prev: Value) -> Any:
+        """The entry from this state: a float vehicle plans from its own, a batch from its first member's (the
+        simulator's batches start alike, at rest)."""
+        x0 = tuple(float(np.ravel(v)[0]) for v in (yaw, rate, tau_prev))
+        return planner.entry(orbit, n, x0, x0[2])
+
+
+ControlLaw = TdeIsmc | Smc | TdeIsmcSmooth | SmcSmooth | TdePreview

@@ -51,6 +51,9 @@ REFERENCES: dict[str, ReferenceSpec] = {
     "d": ReferenceSpec("d", "sine", 30.0, 4.0, 0.0, 20.0, "sine, 0.25 Hz, larger"),
 }
 REFERENCE_NAMES = tuple(REFERENCES)
+#: Where the controller's reference comes from: ``setpoint``, the flight computer's YAW_SETPOINT frames, a sample at a
+#: time; ``generated``, the controller itself (CTRL_CMD REFERENCE A-D), exact and known ahead.
+REFERENCE_SOURCES = ("setpoint", "generated")
 
 
 def get_reference(name: str) -> ReferenceSpec:

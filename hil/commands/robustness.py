@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from firmware_py.argtypes import choices_or_all, number
-from firmware_py.control.references import REFERENCE_NAMES
+from firmware_py.control.references import REFERENCE_NAMES, REFERENCE_SOURCES
 from firmware_py.wire.messages import LAW_NAMES
 from hil.plant import PLANT_NAMES
 
@@ -30,6 +30,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                    help="seed of the draws and of the sensor noise (default: 0)")
     p.add_argument("--spread", type=number(0, 0.95, unit="(relative)"), default=0.5, metavar="X",
                    help="half-width of the uniform scale around 1, 0 to 0.95 (default: 0.5, i.e. ±50 %%)")
+    p.add_argument("--reference-source", choices=REFERENCE_SOURCES, default="setpoint",
+                   help="setpoint: the reference arrives as YAW_SETPOINT, a sample at a time (default); generated: "
+                   "the controller generates it (CTRL_CMD REFERENCE A-D) and knows it ahead: tde-preview plans on it")
     p.add_argument("--json", action="store_true", help="print one JSON object (a list of them for several laws)")
     p.add_argument("--plot", metavar="DIR", help="write an RMSE histogram per law (robustness_<law>.png) to DIR")
     p.set_defaults(func=_do_robustness)
@@ -48,7 +51,8 @@ def _do_robustness(args: argparse.Namespace) -> int:
     for i, law in enumerate(args.law):
         t0 = time.perf_counter()
         results.append(robustness(law, args.plant, args.reference, draws=args.draws, seed=args.seed,
-                                  spread=args.spread, progress=bar.part(i, law)))
+                                  spread=args.spread, progress=bar.part(i, law),
+                                  reference_source=args.reference_source))
         print(f"{law}: {args.draws} draws in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     if args.json:
         objects = [r.as_dict() for r in results]

@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from firmware_py.argtypes import choices_or_all, number
-from firmware_py.control.references import REFERENCE_NAMES
+from firmware_py.control.references import REFERENCE_NAMES, REFERENCE_SOURCES
 from firmware_py.wire.messages import LAW_NAMES
 from hil.plant import PLANT_NAMES
 
@@ -39,6 +39,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                    help=f"sample rate of the controller and the plant (default: {1 / DT_S:g}, the paper's 1 ms)")
     p.add_argument("--wire", action="store_true",
                    help="apply the CAN resolutions exactly as the codec does (what a lockstep HIL run sees)")
+    p.add_argument("--reference-source", choices=REFERENCE_SOURCES, default="setpoint",
+                   help="setpoint: the reference arrives as YAW_SETPOINT, a sample at a time (default); generated: "
+                   "the controller generates it (CTRL_CMD REFERENCE A-D) and knows it ahead: tde-preview plans on it")
     p.add_argument("--plot", metavar="DIR", help="write the PNG figures (tracking, error, rudder_cmd) to DIR")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object instead of the table")
     p.set_defaults(func=_do_sim)
@@ -59,10 +62,11 @@ def _do_sim(args: argparse.Namespace) -> int:
         overrides["tde_filter_s"] = args.tde_filter
     settings = sim_settings(params, **overrides)
     result = report.sweep(args.law, args.reference, params, settings, duration_s=args.duration, wire=args.wire,
-                          dt_s=1 / args.rate_hz, progress=None if args.json else sys.stderr)
+                          dt_s=1 / args.rate_hz, progress=None if args.json else sys.stderr,
+                          reference_source=args.reference_source)
     described = {"plant": args.plant, "lag": params.lag_placement, "lag_time_constant_s": params.lag_time_constant_s,
                  "tde_filter_s": settings.tde_filter_s, "gain_units": args.gain_units, "wire": args.wire,
-                 "dt_s": 1 / args.rate_hz}
+                 "dt_s": 1 / args.rate_hz, "reference_source": args.reference_source}
     print(report.as_json(result, described) if args.json else report.table(result))
     if args.plot:
         from hil.plots import sim_figures
