@@ -21,6 +21,7 @@ COMMANDS = {
     "plant": "hil.commands.plant",
     "hil": "hil.commands.hil",
     "robustness": "hil.commands.robustness",
+    "bound": "hil.commands.bound",
     "metrics": "hil.commands.metrics",
     "decode": "firmware_py.commands.decode",
     "busload": "firmware_py.commands.busload",

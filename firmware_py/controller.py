@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from firmware_py.config import ControllerSettings
 from firmware_py.control.laws import ControlLaw
 from firmware_py.control.limits import limit_rudder
-from firmware_py.control.references import YawReference, evaluate, get_reference
+from firmware_py.control.references import ReferenceSpec, YawReference, evaluate, get_reference
 from firmware_py.wire import dbc
 from firmware_py.wire.codec import Accepted, Rejected, RejectReason
 from firmware_py.wire.messages import (
@@ -164,11 +164,18 @@ class ControllerCore:
         if isinstance(msg, YawSetpoint):
             self.setpoint, self.setpoint_s = msg, now_s
         elif isinstance(msg, CtrlCmd):
+            fresh = msg.law != self.law_id or msg.reference is not self.reference
             self.mode_req, self.reference = msg.mode_req, msg.reference
             if msg.law != self.law_id:  # a fresh law; its first command is rate limited against the last sent
                 self.law_id = msg.law
                 self.law = self.settings.make_law(law_name(msg.law))
+            if fresh and self.state is CtrlState.TRACKING:
+                self.law.preview(self._generated())
         return None
+
+    def _generated(self) -> ReferenceSpec | None:
+        """The reference the controller generates (CTRL_CMD REFERENCE A-D), or None for SETPOINT."""
+        return None if self.reference is Reference.SETPOINT else get_reference(self.reference.name.lower())
 
     def on_id_conflict(self, now_s: float) -> None:
         """A frame with one of this node's own identifiers came from another node."""
@@ -215,6 +222,7 @@ class ControllerCore:
             self.valid_streak = 0  # recovery counts frames received after the fault
         if state == CtrlState.TRACKING:
             self.law.reset()
+            self.law.preview(self._generated())  # a law that plans ahead plans from here (tde-preview)
             self.tracking_since_s = now_s
         if state != self.state:
             self.transitions.append((self.state, state))
@@ -268,8 +276,9 @@ class ControllerCore:
         if self.state is CtrlState.TRACKING and self.feedback is not None:
             fb = self.feedback
             yaw_ref, yaw_rate_ref, yaw_acc_ref = self._reference(now_s)
+            t_ref = None if self.reference is Reference.SETPOINT else now_s - self.tracking_since_s
             raw = self.law.step(fb.yaw_deg, fb.yaw_rate_deg_s, yaw_ref, yaw_rate_ref, yaw_acc_ref, self.last_sent_deg,
-                                self.last_saturated)
+                                self.last_saturated, t_ref)
             rudder, saturated = limit_rudder(raw, self.last_sent_deg, self.limits, self.dt_s)
             self.yaw_error_deg = yaw_ref - fb.yaw_deg
             if saturated:

@@ -64,6 +64,7 @@ class HilRun:
     interface: str = "virtual"
     channel: str = "vcan0"
     reference: str = "c"
+    reference_source: str = "setpoint"
     law: str = "tde-ismc"
     plant: str = "paper"
     lockstep: bool = False
@@ -101,7 +102,8 @@ def controller_argv(run: HilRun) -> list[str]:
 def plant_argv(run: HilRun) -> list[str]:
     """``duav plant`` for this run."""
     argv = [sys.executable, "-m", "duav", "plant", "--interface", run.interface, "--channel", run.channel,
-            "--reference", run.reference, "--law", run.law, "--plant", run.plant, "--rate-hz", str(run.rate_hz)]
+            "--reference", run.reference, "--reference-source", run.reference_source, "--law", run.law, "--plant",
+            run.plant, "--rate-hz", str(run.rate_hz)]
     if run.lockstep:
         argv.append("--lockstep")
     if run.duration_s is not None:
@@ -194,7 +196,7 @@ def run_virtual(run: HilRun, log_path: Path) -> None:
     ctrl_thread.start()
     core = PlantCore(PLANTS[run.plant], run.reference, law_by_name(run.law), dt_s=1.0 / run.rate_hz,
                      lockstep=run.lockstep, duration_s=run.duration_s, faults=faults_mod.parse(run.faults),
-                     setpoint_every=1 if run.lockstep else 2)
+                     setpoint_every=1 if run.lockstep else 2, reference_source=run.reference_source)
     plant = PlantNode(can.Bus(interface="virtual", channel=channel), core)
     try:
         if not run.lockstep:

@@ -7,8 +7,9 @@ Roles, all driven by simulated sample numbers k (time ``k dt``) and decoded fram
 - the four servos: they hold the newest valid ``RUDDER_CMD`` and go neutral when none came for the servo
   watchdog time (``PlantParams.servo_watchdog_s``, and at least 5 samples);
 - the flight computer: ``YAW_SETPOINT`` from the reference every ``setpoint_every`` samples, ``CTRL_CMD`` at its
-  DBC cycle time (ARM during the lockstep pre-roll, TRACK afterwards, DISARM at the end), ``PLANT_STATUS`` at
-  its DBC cycle time.
+  DBC cycle time (ARM during the lockstep pre-roll, TRACK afterwards, DISARM at the end; REFERENCE SETPOINT, or with
+  ``reference_source="generated"`` the reference's letter, which the controller then generates itself, the
+  setpoints still sent for the record), ``PLANT_STATUS`` at its DBC cycle time.
 The shell (``hil.plant_node``) moves frames and decides when the next sample starts (lockstep or real time).
 """
 
@@ -19,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_py.control.references import evaluate, get_reference
+from firmware_py.control.references import REFERENCE_SOURCES, evaluate, get_reference
 from firmware_py.wire import dbc
 from firmware_py.wire.codec import Accepted, Rejected
 from firmware_py.wire.messages import (
@@ -63,9 +64,14 @@ class PlantCore:
     """The vehicle, IMU, servos and flight computer of one run."""
 
     def __init__(self, params: PlantParams, reference: str, law: Law, *, dt_s: float = 0.001, lockstep: bool = False,
-                 duration_s: float | None = None, faults: Faults = Faults(), setpoint_every: int = 1) -> None:
+                 duration_s: float | None = None, faults: Faults = Faults(), setpoint_every: int = 1,
+                 reference_source: str = "setpoint") -> None:
+        if reference_source not in REFERENCE_SOURCES:
+            raise ValueError(f"reference_source must be one of {', '.join(REFERENCE_SOURCES)}, "
+                             f"got {reference_source!r}")
         self.dt_s = dt_s
         self.spec = get_reference(reference)
+        self.requested = Reference.SETPOINT if reference_source == "setpoint" else Reference[self.spec.name.upper()]
         self.law = law
         self.lockstep = lockstep
         self.n_steps = round((duration_s if duration_s is not None else self.spec.horizon_s) / dt_s)
@@ -100,7 +106,7 @@ class PlantCore:
 
     # -- outputs --------------------------------------------------------------------------------------------
     def ctrl_cmd(self, mode: ModeReq) -> CtrlCmd:
-        return CtrlCmd(mode, self.law, Reference.SETPOINT)
+        return CtrlCmd(mode, self.law, self.requested)
 
     def feedback(self, t_s: float) -> YawFeedback | None:
         """The IMU frame of this sample, or None when a fault withholds it."""

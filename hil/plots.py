@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from firmware_py.control.references import REFERENCES
+from hil.bound import Bound
 from hil.busmetrics import BusReport
 from hil.robustness import Robustness
 from hil.sim import RunRecord
@@ -136,3 +137,29 @@ def rudder_comparison(runs: Sequence[tuple[str, BusReport]], out_dir: Path) -> P
         ax.grid(True)
     axes[-1, 0].set_xlabel("time [s]")
     return _save(fig, out_dir / "hil_rudders.png")
+
+
+def bound_figure(bound: Bound, runs: Sequence[RunRecord], out_dir: Path) -> Path:
+    """``bound_<ref>.png``: the reference, the bound's yaw and each law's, and their rudder commands."""
+    plt = _pyplot()
+    import numpy as np
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    t = np.arange(len(bound.command_deg)) * bound.metrics.horizon_s / len(bound.command_deg)
+    ax1.plot(t, bound.yaw_ref_deg, "k--", lw=1, label="reference")
+    ax1.plot(t, bound.yaw_deg, lw=1.2, label=f"bound: RMSE {bound.metrics.rmse:.3f} deg")
+    ax2.plot(t, bound.command_deg, lw=1.2, label=f"bound: TV {bound.metrics.control_tv:.0f} deg")
+    for run in runs:
+        m = run.metrics()
+        ax1.plot(run.t_s, run.yaw_true_deg, lw=0.8, label=f"{run.law}: RMSE {m.rmse:.3f} deg")
+        ax2.plot(run.t_s, run.rudder_deg[:, 0], lw=0.8, label=f"{run.law}: TV {m.control_tv:.0f} deg")
+    ax1.set_ylabel("yaw [deg]")
+    ax2.set_ylabel("rudder command [deg]")
+    ax2.set_xlabel("time [s]")
+    for ax in (ax1, ax2):
+        ax.grid(True)
+        ax.legend(fontsize=8)
+    budget = "no TV budget" if bound.tv_budget_deg is None else f"TV budget {bound.tv_budget_deg:.0f} deg"
+    ax1.set_title(f"reference ({bound.reference}), plant {bound.plant}: the best held command ({budget})")
+    return _save(fig, out_dir / f"bound_{bound.reference}.png")

@@ -89,7 +89,7 @@ class PlanSettings:
 
     block_s: float = 0.1
     cost_every_s: float = 0.02
-    mu: float = 0.02
+    mu: float = 0.03
     margin: float = 0.9
     eps: float = 1e-6
     entry_s: float = 8.0

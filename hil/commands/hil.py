@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from firmware_py.argtypes import choices_or_all, number
-from firmware_py.control.references import REFERENCE_NAMES
+from firmware_py.control.references import REFERENCE_NAMES, REFERENCE_SOURCES
 from firmware_py.wire.messages import LAW_NAMES
 from hil.plant import PLANT_NAMES
 
@@ -29,6 +29,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--law", type=choices_or_all(LAW_NAMES), default=list(DEFAULT_LAWS),
                    help=f"{', '.join(LAW_NAMES)}, a comma list (one run each, in turn), or all (default: the paper's "
                    f"law beside the smooth one, {','.join(DEFAULT_LAWS)})")
+    p.add_argument("--reference-source", choices=REFERENCE_SOURCES, default="setpoint",
+                   help="setpoint: the plant node sends the reference as YAW_SETPOINT (default); generated: its "
+                   "CTRL_CMD asks the controller to generate the reference (tde-preview then plans ahead)")
     p.add_argument("--plant", choices=PLANT_NAMES, default="paper", help="plant (default: paper)")
     p.add_argument("--lockstep", action="store_true",
                    help="plant is the time master (deterministic; equals duav sim --wire)")
@@ -65,7 +68,8 @@ def _do_hil(args: argparse.Namespace) -> int:
         log = Path(args.log) if args.log else None
         if log is not None and several:
             log = log.with_name(f"{log.stem}-{law}{log.suffix}")
-        run = HilRun(interface=interface, channel=args.channel, reference=args.reference, law=law,
+        run = HilRun(interface=interface, channel=args.channel, reference=args.reference,
+                     reference_source=args.reference_source, law=law,
                      plant=args.plant, lockstep=args.lockstep, duration_s=args.duration, rate_hz=args.rate_hz,
                      faults=args.fault, log=log)
         print(f"duav hil: {interface}{' ' + args.channel if interface == 'socketcan' else ''}, reference "

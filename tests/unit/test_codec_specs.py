@@ -262,7 +262,8 @@ def _with_contract(monkeypatch: pytest.MonkeyPatch, text: str) -> None:
 def test_an_enumeration_with_a_gap_is_checked_against_its_val_table(monkeypatch: pytest.MonkeyPatch) -> None:
     """A contract whose CTRL_CMD.LAW has 2 bits and lists no 2: its 2 bits and [0, 3] carry a 2 that has no VAL_
     entry, so the decoder checks LAW though its range is the raw range (without the gap it would not)."""
-    two_bits = DBC_TEXT.replace("SG_ LAW : 18|3@1+ (1,0) [0|3]", "SG_ LAW : 18|2@1+ (1,0) [0|3]", 1)
+    two_bits = DBC_TEXT.replace("SG_ LAW : 18|3@1+ (1,0) [0|4]", "SG_ LAW : 18|2@1+ (1,0) [0|3]", 1).replace(
+        ' 3 "SMC_SMOOTH" 4 "TDE_PREVIEW" ;', ' 3 "SMC_SMOOTH" ;', 1)
     _with_contract(monkeypatch, two_bits)
     assert "LAW" not in {c[0] for c in codec._spec(CtrlCmd).decode_checks}  # no gap: the raw range is the range
     _with_contract(monkeypatch, two_bits.replace('VAL_ 80 LAW 0 "TDE_ISMC" 1 "SMC" 2 "TDE_ISMC_SMOOTH" ',
@@ -308,7 +309,7 @@ def test_enumeration_converters_take_exactly_the_contracts_values() -> None:
     convert = dict(zip([f for f, _ in spec.fields], spec.converters, strict=True))
     assert [convert["state"](v) for v in range(5)] == list(CtrlState)
     assert convert["faults"](63) == CtrlFault(63) and type(convert["faults"](0)) is CtrlFault
-    for field, outside in (("state", 5), ("state", -1), ("faults", 64), ("law", 4)):
+    for field, outside in (("state", 5), ("state", -1), ("faults", 64), ("law", 5)):
         with pytest.raises(KeyError):
             convert[field](outside)
 

@@ -110,7 +110,7 @@ def test_cpu_lists_are_whole_cpu_numbers_in_range_sorted_once_each() -> None:
 
 
 def test_allowed_says_the_range_in_the_keys_own_words() -> None:
-    assert KEYS["law"].allowed() == "one of tde-ismc, smc, tde-ismc-smooth, smc-smooth"
+    assert KEYS["law"].allowed() == "one of tde-ismc, smc, tde-ismc-smooth, smc-smooth, tde-preview"
     assert KEYS["timing"].allowed() == "one of timer, feedback"
     assert KEYS["mlockall"].allowed() == "true or false"
     assert KEYS["cpu_affinity"].allowed() == "a list of CPU numbers in [0, 1023], [] for any CPU"
@@ -246,7 +246,7 @@ def test_make_law_builds_each_law_with_these_gains(law: str) -> None:
     s = build(k_sigma=2.0, k_i=0.25, k_n=0.5, k_s=3.0, k_dot=4.0, tde_filter_s=0.5, rate_hz=500.0)
     made = s.make_law(law)
     assert type(made).__name__ == {"tde-ismc": "TdeIsmc", "smc": "Smc", "tde-ismc-smooth": "TdeIsmcSmooth",
-                                   "smc-smooth": "SmcSmooth"}[law]
+                                   "smc-smooth": "SmcSmooth", "tde-preview": "TdePreview"}[law]
     assert made.dt_s == 0.002 and s.make_law(law, dt_s=0.01).dt_s == 0.01
     if law == "tde-ismc":
         assert (made.gains.k_sigma, made.gains.k_i, made.gains.k_n, made.tde_filter_s) == (2.0, 0.25, 0.5, 0.5)

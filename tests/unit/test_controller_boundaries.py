@@ -444,6 +444,9 @@ class Recorder:
     def reset(self) -> None:
         self.law.reset()
 
+    def preview(self, spec: object) -> None:
+        self.law.preview(spec)
+
     def step(self, *args: object) -> float:
         self.calls.append(args)
         return self.law.step(*args)
@@ -460,7 +463,7 @@ def test_the_law_is_given_the_command_last_sent_and_whether_a_limit_changed_it(l
     assert len(recorder.calls) == 120 == h.core.ticks
     previous = (0.0, False)  # the neutral command of the ticks before TRACKING, unlimited
     for i, (args, report) in enumerate(zip(recorder.calls, h.reports, strict=True)):
-        assert args == (3.0 - 0.01 * i, 0.0, -30.0, -4.0, 2.5, *previous)
+        assert args == (3.0 - 0.01 * i, 0.0, -30.0, -4.0, 2.5, *previous, None)  # None: no reference time (SETPOINT)
         previous = (report.rudder_deg, report.saturated)
     assert any(r.saturated for r in h.reports)
 
