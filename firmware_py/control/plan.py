@@ -204,15 +204,17 @@ class Planner:
         self.r = np.asarray(reference, dtype=float)
         period = len(self.r)
         dt = model.dt_s
-        self.m = m = round(settings.block_s / dt)
-        every = max(1, round(settings.cost_every_s / dt))
-        if self.r.ndim != 1 or m < 1 or period % m:
-            raise ValueError(f"the reference period ({period * dt:g} s) must be a whole number of "
-                             f"{settings.block_s:g} s blocks")
+        if self.r.ndim != 1 or period < 2:
+            raise ValueError(f"the reference needs its samples over one period, got shape {self.r.shape}")
+        # the blocks tile the period: the divisor of its sample count nearest to block_s
+        wanted = settings.block_s / dt
+        self.m = m = min((d for d in range(1, period + 1) if period % d == 0), key=lambda d: (abs(d - wanted), d))
+        every = max(1, min(m, round(settings.cost_every_s / dt)))
         self.block = _Block(*model.discrete(), m)
+        self.block_dt = dt
         self.settings = settings
         self.limit = settings.margin * rudder_limit_deg
-        self.move = rudder_rate_limit_deg_s * settings.block_s  # the largest knot-to-knot change a servo ramp allows
+        self.move = rudder_rate_limit_deg_s * m * dt  # the largest knot-to-knot change a servo ramp allows
         self.lam = settings.mu * float(np.mean(self.r * self.r)) / rudder_limit_deg  # the move weight, mu
         self.w = every * dt
         self.rows = np.arange(0, m, every)  # the error samples inside a block
@@ -240,7 +242,7 @@ class Planner:
         commanded ``command_before_deg``: whole blocks of at least ``entry_s``, in v = U (nb0) with an affine part,
         ending on the orbit's state and knot at that phase."""
         m, block, period = self.m, self.block, len(self.r)
-        nb0 = math.ceil(self.settings.entry_s / self.settings.block_s)
+        nb0 = math.ceil(self.settings.entry_s / (m * self.block_dt))
         phase = (start + nb0 * m) % period
         x0 = np.asarray(x0, dtype=float)
         one = np.eye(nb0 + 1)  # the last column carries the constants

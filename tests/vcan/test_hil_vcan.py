@@ -61,11 +61,12 @@ def hil_json(*args: str, timeout: float = 900, channel: str = "vcan0") -> dict:
 
 
 def sim_metrics(reference: str, law: str, duration_s: float, wire: bool, dt_s: float = 0.001,
-                plant: str = "paper") -> dict:
+                plant: str = "paper", reference_source: str = "setpoint") -> dict:
     """``duav sim --json`` of one run, as a user would type it (through the fork server: this process never pays
     for scipy in the emulated guest); the figures of the measured yaw, what crosses the bus."""
     argv = duav("sim", "--json", "--reference", reference, "--law", law, "--duration", str(duration_s), "--plant",
-                plant, "--rate-hz", str(1 / dt_s), *(["--wire"] if wire else []))
+                plant, "--rate-hz", str(1 / dt_s), "--reference-source", reference_source,
+                *(["--wire"] if wire else []))
     out = forkserver.run(argv, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     (row,) = json.loads(out.stdout)["results"]
@@ -109,12 +110,15 @@ class Lockstep:
     plant: str = "paper"
     duration_s: float = LOCKSTEP_S
     watched: bool = False  # a person watches it with ``candump -L``
+    reference_source: str = "setpoint"
 
 
 PAPER_RUNS = [Lockstep("c", "tde-ismc", watched=True), Lockstep("c", "smc"), Lockstep("d", "tde-ismc"),
               Lockstep("d", "smc"), Lockstep("c", "tde-ismc-smooth"), Lockstep("c", "smc-smooth")]
 # long enough for the paper law's chattering to show (TV ratio 0.43 at 1.5 s, 0.65 at 1.25 s)
 REALISTIC_RUNS = {law: Lockstep("c", law, plant="realistic", duration_s=1.5) for law in ("tde-ismc", "tde-ismc-smooth")}
+# the preview law plans on a reference the controller generates (CTRL_CMD REFERENCE C), once per process
+PREVIEW_RUN = Lockstep("c", "tde-preview", plant="realistic", duration_s=1.5, reference_source="generated")
 
 
 @dataclass
@@ -132,10 +136,12 @@ def _run_lockstep(run: Lockstep, channels: queue.Queue[str], artifacts: Path) ->
     try:
         with watching(channel, dump) if dump else contextlib.nullcontext():
             got = hil_json("--lockstep", "--plant", run.plant, "--reference", run.reference, "--law", run.law,
-                           "--duration", str(run.duration_s), channel=channel)
+                           "--duration", str(run.duration_s), "--reference-source", run.reference_source,
+                           channel=channel)
     finally:
         channels.put(channel)
-    want = sim_metrics(run.reference, run.law, run.duration_s, wire=True, plant=run.plant)
+    want = sim_metrics(run.reference, run.law, run.duration_s, wire=True, plant=run.plant,
+                       reference_source=run.reference_source)
     print(f"\nlockstep {run.reference}/{run.law}/{run.plant} on {channel}: {time.monotonic() - t0:.1f} s",
           flush=True)
     return LockstepResult(got, want, channel, dump)
@@ -151,13 +157,27 @@ def lockstep_runs(vcan_channels: list[str], artifacts: Path) -> dict[Lockstep, L
     channels: queue.Queue[str] = queue.Queue()
     for ch in vcan_channels:
         channels.put(ch)
-    runs = [*PAPER_RUNS, *REALISTIC_RUNS.values()]
+    runs = [*PAPER_RUNS, *REALISTIC_RUNS.values(), PREVIEW_RUN]
     with ThreadPoolExecutor(max_workers=len(vcan_channels)) as pool:
         futures = {run: pool.submit(_run_lockstep, run, channels, artifacts) for run in runs}
         return {run: f.result() for run, f in futures.items()}
 
 
 @pytest.mark.parametrize("run", PAPER_RUNS, ids=[f"{r.reference}-{r.law}" for r in PAPER_RUNS])
+def test_lockstep_of_the_preview_law_on_a_generated_reference_equals_sim(
+        lockstep_runs: dict[Lockstep, LockstepResult]) -> None:
+    """tde-preview on vcan0, the controller generating (c) and planning once in its process, equals duav sim --wire
+    --reference-source generated, as the other laws equal theirs."""
+    res = lockstep_runs[PREVIEW_RUN]
+    got, want = res.got, res.want
+    print(f"\npreview c/tde-preview on {res.channel}: HIL rmse {got['rmse']:.9f} tv {got['control_tv']:.3f}; "
+          f"sim --wire rmse {want['rmse']:.9f} tv {want['control_tv']:.3f}")
+    assert got["samples"] == want["samples"]
+    for key in ("rmse", "itae", "control_tv"):
+        assert got[key] == pytest.approx(want[key], rel=1e-6), key
+    assert got["e2e_errors"] == {} and "TRACKING" in got["controller_states"]
+
+
 def test_lockstep_equals_sim(run: Lockstep, lockstep_runs: dict[Lockstep, LockstepResult]) -> None:
     res = lockstep_runs[run]
     got, want = res.got, res.want
