@@ -110,6 +110,30 @@ def table(result: SweepResult) -> str:
     return "\n".join(lines)
 
 
+def bounds(records: Sequence[RunRecord], params: PlantParams) -> list[dict[str, object]]:
+    """Each run against the bound (``hil.bound``) on its plant, computed at the run's own control TV."""
+    from firmware_py.control.references import get_reference
+    from hil.bound import ratio, solve
+
+    out = []
+    for r in records:
+        m = r.metrics()
+        b = solve(get_reference(r.reference), params, tv_budget_deg=m.control_tv, horizon_s=m.horizon_s)
+        out.append({"reference": r.reference, "law": r.law, "rmse": m.rmse, "control_tv": m.control_tv,
+                    "bound_rmse": b.metrics.rmse, "ratio": _num(ratio(m.rmse, b))})
+    return out
+
+
+def bounds_table(rows: Sequence[dict[str, object]]) -> str:
+    lines = ["each run against the bound at its own control TV (duav bound; exact plant, no noise, no delay):",
+             f"{'ref':3s} {'law':15s} {'RMSE':>9s} {'bound':>9s} {'x bound':>8s}"]
+    for row in rows:
+        ratio = row["ratio"]
+        lines.append(f"{row['reference']!s:3s} {row['law']!s:15s} {row['rmse']:9.4f} {row['bound_rmse']:9.4f} "
+                     f"{f'{ratio:7.2f}x' if isinstance(ratio, float) else '      -'}")
+    return "\n".join(lines)
+
+
 def references_table() -> str:
     lines = ["| ref | kind | amplitude [deg] | period [s] | frequency [Hz] | ramp [s] | horizon [s] | note |",
              "|---|---|---|---|---|---|---|---|"]

@@ -49,6 +49,7 @@ class Robustness:
     saturated_share: npt.NDArray[np.float64]
     diverged: npt.NDArray[np.bool_]
     reference_rms_deg: float
+    bound_rmse_deg: float | None = None  # the nominal plant's bound at the median control TV, when asked for
 
     def as_dict(self) -> dict[str, object]:
         def finite(d: dict[str, float]) -> dict[str, float | None]:
@@ -60,6 +61,10 @@ class Robustness:
             "rmse": finite({**_percentiles(self.rmse_deg, (5, 50, 95)), "max": float(np.max(self.rmse_deg))}),
             "control_tv": finite(_percentiles(self.control_tv_deg, (50, 95))),
             "saturated_share": _percentiles(self.saturated_share, (50, 95)),
+            **({} if self.bound_rmse_deg is None else {
+                "bound_rmse": self.bound_rmse_deg,
+                "rmse_over_bound": finite({k: v / self.bound_rmse_deg for k, v in
+                                           _percentiles(self.rmse_deg, (50, 95)).items()})}),
         }
 
     def text(self) -> str:
@@ -71,7 +76,10 @@ class Robustness:
         return (f"{self.law:16s} {self.draws} draws, spread ±{100 * self.spread:g} %: diverged {d['diverged']}, "
                 f"tracking share {d['tracking_share']:.3f}; RMSE p5 {f(r['p5'])} p50 {f(r['p50'])} "  # type: ignore[index]
                 f"p95 {f(r['p95'])} max {f(r['max'])} deg; control TV p50 {f(tv['p50'])} p95 {f(tv['p95'])} deg; "  # type: ignore[index]
-                f"saturated share p50 {sat['p50']:.3f} p95 {sat['p95']:.3f}")  # type: ignore[index]
+                f"saturated share p50 {sat['p50']:.3f} p95 {sat['p95']:.3f}"  # type: ignore[index]
+                + ("" if self.bound_rmse_deg is None else
+                   f"; RMSE p50 {d['rmse_over_bound']['p50']:.2f}x p95 {d['rmse_over_bound']['p95']:.2f}x the "  # type: ignore[index]
+                   f"nominal plant's bound at the median TV ({self.bound_rmse_deg:.3f} deg)"))
 
 
 def robustness(law: str, plant: str = "realistic", reference: str = "c", *, draws: int = 200, seed: int = 0,

@@ -33,6 +33,9 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--reference-source", choices=REFERENCE_SOURCES, default="setpoint",
                    help="setpoint: the reference arrives as YAW_SETPOINT, a sample at a time (default); generated: "
                    "the controller generates it (CTRL_CMD REFERENCE A-D) and knows it ahead: tde-preview plans on it")
+    p.add_argument("--bound", action="store_true",
+                   help="also the RMSE percentiles as multiples of the bound (duav bound) on the nominal plant at the "
+                   "law's median control TV")
     p.add_argument("--json", action="store_true", help="print one JSON object (a list of them for several laws)")
     p.add_argument("--plot", metavar="DIR", help="write an RMSE histogram per law (robustness_<law>.png) to DIR")
     p.set_defaults(func=_do_robustness)
@@ -42,6 +45,8 @@ def _do_robustness(args: argparse.Namespace) -> int:
     import json
     import time
     from pathlib import Path
+
+    import numpy as np
 
     from hil.progress import Progress
     from hil.robustness import robustness
@@ -54,6 +59,15 @@ def _do_robustness(args: argparse.Namespace) -> int:
                                   spread=args.spread, progress=bar.part(i, law),
                                   reference_source=args.reference_source))
         print(f"{law}: {args.draws} draws in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    if args.bound:
+        from firmware_py.control.references import get_reference
+        from hil.bound import solve
+        from hil.plant import plant_params
+
+        for r in results:
+            tv = float(np.median(r.control_tv_deg))
+            b = solve(get_reference(args.reference), plant_params(args.plant), tv_budget_deg=tv)
+            r.bound_rmse_deg = b.metrics.rmse
     if args.json:
         objects = [r.as_dict() for r in results]
         print(json.dumps(objects[0] if len(objects) == 1 else objects))

@@ -42,12 +42,16 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--reference-source", choices=REFERENCE_SOURCES, default="setpoint",
                    help="setpoint: the reference arrives as YAW_SETPOINT, a sample at a time (default); generated: "
                    "the controller generates it (CTRL_CMD REFERENCE A-D) and knows it ahead: tde-preview plans on it")
+    p.add_argument("--bound", action="store_true",
+                   help="also each run's RMSE as a multiple of the bound at its own control TV (duav bound; a QP per "
+                   "run, about a second each)")
     p.add_argument("--plot", metavar="DIR", help="write the PNG figures (tracking, error, rudder_cmd) to DIR")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object instead of the table")
     p.set_defaults(func=_do_sim)
 
 
 def _do_sim(args: argparse.Namespace) -> int:
+    import json
     from pathlib import Path
 
     from firmware_py.control.laws import paper_gains
@@ -67,7 +71,16 @@ def _do_sim(args: argparse.Namespace) -> int:
     described = {"plant": args.plant, "lag": params.lag_placement, "lag_time_constant_s": params.lag_time_constant_s,
                  "tde_filter_s": settings.tde_filter_s, "gain_units": args.gain_units, "wire": args.wire,
                  "dt_s": 1 / args.rate_hz, "reference_source": args.reference_source}
-    print(report.as_json(result, described) if args.json else report.table(result))
+    against = report.bounds(result.records, params) if args.bound else None
+    if args.json:
+        doc = json.loads(report.as_json(result, described))
+        if against is not None:
+            doc["bounds"] = against
+        print(json.dumps(doc))
+    else:
+        print(report.table(result))
+        if against is not None:
+            print(report.bounds_table(against))
     if args.plot:
         from hil.plots import sim_figures
 
