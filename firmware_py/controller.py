@@ -169,7 +169,7 @@ class ControllerCore:
             if msg.law != self.law_id:  # a fresh law; its first command is rate limited against the last sent
                 self.law_id = msg.law
                 self.law = self.settings.make_law(law_name(msg.law))
-            if fresh and self.state is CtrlState.TRACKING:
+            if fresh:  # a law that plans ahead plans now, before tracking starts (tde-preview: a QP, once)
                 self.law.preview(self._generated())
         return None
 
@@ -222,7 +222,7 @@ class ControllerCore:
             self.valid_streak = 0  # recovery counts frames received after the fault
         if state == CtrlState.TRACKING:
             self.law.reset()
-            self.law.preview(self._generated())  # a law that plans ahead plans from here (tde-preview)
+            self.law.preview(self._generated())  # made when the reference was selected: only picked here
             self.tracking_since_s = now_s
         if state != self.state:
             self.transitions.append((self.state, state))

@@ -33,6 +33,7 @@ controller default is ``tde_filter_s = 1.0`` and ``duav sim --tde-filter 0`` sho
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -456,9 +457,13 @@ class SmcSmooth(_Smooth):
 class TdePreview(_Smooth):
     """tde-preview: the plan's command fed forward, tracked through the lag inversion; tde-ismc-smooth without one.
 
-    ``preview(spec)`` (the generated reference, or None for SETPOINT) arms the plan; the first step after it plans
-    from the measured state. Per step with a plan, at reference sample n = t / L (psi_p, psi_p', delta_p, tau_p: the
-    plan at n, its states compared d samples back, where the feedback comes from):
+    ``preview(spec)`` (the generated reference, or None for SETPOINT) selects the plan: made once per reference and
+    process when the reference is first selected (``reference_plans``: the orbit and the entry from rest; the
+    controller selects it as soon as a CTRL_CMD names it, so the QP runs before tracking starts, not in a tick).
+    Tracking that starts with the reference (its sample 0) follows the entry from rest; starting anywhere else
+    (the reference changed while tracking) it follows the orbit from that sample, the loops taking up the
+    difference. Per step with a plan, at reference sample n = t / L (psi_p, psi_p', delta_p, tau_p: the plan at n,
+    its states taken d samples back, where the feedback comes from):
       S1  rudder model       as tde-ismc-smooth
       S2  TDE on the model   Lambda = c psi''(t-L) - K delta_bar - c (Q psi' + P psi): eq. (5) less what the
                              nominal model already explains (the plan uses Q and P); Lambda_hat = LP2_{T_lambda}
@@ -471,23 +476,28 @@ class TdePreview(_Smooth):
                              when on plan, corrections reaching the rudder with T_c
     """
 
+    uses_preview = True
+
     def __init__(self, model: NominalModel, design: SmoothDesign, dt_s: float, *, rudder_rate_limit_deg_s: float,
                  plan_settings: Any = None) -> None:
-        from firmware_py.control.plan import PlanSettings  # here: the other laws need no planner
+        from firmware_py.control.plan import PlanModel, PlanSettings  # here: the other laws need no planner
 
         super().__init__(model, design, dt_s)
         self.smooth = TdeIsmcSmooth(model, design, dt_s)
-        self.uses_preview = True
-        self.rudder_rate_limit_deg_s = rudder_rate_limit_deg_s
+        self.plan_model = PlanModel(float(np.mean(model.k)), float(np.mean(model.q)), float(np.mean(model.p)),
+                                    design.rudder_lag_s, dt_s)
+        self.rudder_rate_limit_deg_s = min(rudder_rate_limit_deg_s, 1e9)  # "inf": no slew bound the solver sees
         self.plan_settings = plan_settings if plan_settings is not None else PlanSettings()
         self.omega_fb = self.lam / 2.0  # the tracking loop an octave below the reaching loop
         self.spec: Any = None
-        self.plan: Any = None
-        self._planners: dict[Any, tuple[Any, Any]] = {}  # per reference: its planner and orbit (made once)
+        self.plans: Any = None  # (orbit, entry from rest) of the selected reference
+        self.plan: Any = None  # what this tracking follows
 
     def preview(self, spec: Any) -> None:
         """The reference the controller generates from now on (a ``ReferenceSpec``), or None: no preview."""
         self.spec, self.plan = spec, None
+        self.plans = None if spec is None else reference_plans(self.plan_model, spec, self.design.rudder_limit_deg,
+                                                               self.rudder_rate_limit_deg_s, self.plan_settings)
         self.smooth.reset()
         self.started = False
 
@@ -497,37 +507,22 @@ class TdePreview(_Smooth):
         if hasattr(self, "smooth"):
             self.smooth.reset()
 
-    def _orbit(self, spec: Any) -> tuple[Any, Any]:
-        from firmware_py.control.plan import PlanModel, Planner
-        from firmware_py.control.references import evaluate
-
-        if spec not in self._planners:
-            m, dt = self.model, self.dt_s
-            period = round(spec.period_s / dt)
-            r = evaluate(spec, np.arange(period) * dt)[0]
-            planner = Planner(PlanModel(float(np.mean(m.k)), float(np.mean(m.q)), float(np.mean(m.p)),
-                                        self.design.rudder_lag_s, dt), r,
-                              rudder_limit_deg=self.design.rudder_limit_deg,
-                              rudder_rate_limit_deg_s=min(self.rudder_rate_limit_deg_s, 1e9),
-                              settings=self.plan_settings)
-            self._planners[spec] = (planner, planner.orbit())
-        return self._planners[spec]
-
     def step(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
              yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False,
              t_s: Value = None) -> Value:
         """The raw command tau [deg]; ``t_s`` is the reference's time [s] when the controller generates it."""
-        if self.spec is None or t_s is None:
+        if self.plans is None or t_s is None:
             return self.smooth.step(yaw_deg, yaw_rate_deg_s, yaw_ref_deg, yaw_rate_ref_deg_s, yaw_acc_ref_deg_s2,
                                     tau_prev_deg, saturated_prev)
         m, dt = self.model, self.dt_s
         K, Cc, c = m.k, self.c_psi_c, m.c
-        n = round(float(np.max(t_s)) / dt)
+        n = round(t_s / dt)
         d = self.design.feedback_delay_samples
         if self.plan is None:
-            planner, orbit = self._orbit(self.spec)
-            start = self._start_plan(planner, orbit, n, yaw_deg, yaw_rate_deg_s, tau_prev_deg)
-            self.plan = start
+            from firmware_py.control.plan import MotionPlan
+
+            orbit, from_rest = self.plans
+            self.plan = from_rest if n == 0 else MotionPlan(n, np.empty(0), np.empty((0, 3)), orbit)
         tau_p, _, _, delta_p = self.plan.sample(n)
         _, psi_p, rate_p, _ = self.plan.sample(max(n - d, self.plan.start))  # the feedback is d samples old
         e, de = yaw_deg - psi_p, yaw_rate_deg_s - rate_p
@@ -553,11 +548,19 @@ class TdePreview(_Smooth):
         delta_d = o.minimum(o.maximum(delta_d, -limit), limit)  # S8
         return self.delta_hat + (tau_p - delta_p) + self.g * (delta_d - self.delta_hat)  # S9
 
-    def _start_plan(self, planner: Any, orbit: Any, n: int, yaw: Value, rate: Value, tau_prev: Value) -> Any:
-        """The entry from this state: a float vehicle plans from its own, a batch from its first member's (the
-        simulator's batches start alike, at rest)."""
-        x0 = tuple(float(np.ravel(v)[0]) for v in (yaw, rate, tau_prev))
-        return planner.entry(orbit, n, x0, x0[2])
 
+@functools.lru_cache(maxsize=32)
+def reference_plans(model: Any, spec: Any, rudder_limit_deg: float, rudder_rate_limit_deg_s: float,
+                    settings: Any) -> tuple[Any, Any]:
+    """(orbit, entry from rest at the reference's start) of a generated reference: the QPs of ``firmware_py.control.
+    plan``, made once per process and argument set (each a fraction of a second to a second here)."""
+    from firmware_py.control.plan import Planner
+    from firmware_py.control.references import evaluate
+
+    period = round(spec.period_s / model.dt_s)
+    planner = Planner(model, evaluate(spec, np.arange(period) * model.dt_s)[0], rudder_limit_deg=rudder_limit_deg,
+                      rudder_rate_limit_deg_s=rudder_rate_limit_deg_s, settings=settings)
+    orbit = planner.orbit()
+    return orbit, planner.entry(orbit, 0, (0.0, 0.0, 0.0), 0.0)
 
 ControlLaw = TdeIsmc | Smc | TdeIsmcSmooth | SmcSmooth | TdePreview

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_py.control.laws import TdeIsmcSmooth, TdePreview
+from firmware_py.control.laws import TdePreview
 from firmware_py.control.references import evaluate, get_reference
 from firmware_py.wire.messages import CtrlState, Law, ModeReq, Reference, RudderCmd
 from hil import bound
@@ -66,30 +66,28 @@ def test_robust_to_half_the_model_wrong() -> None:
     assert d["rmse"]["p95"] <= 1.0, d["rmse"]  # type: ignore[index]
 
 
-def test_a_batch_plans_once_for_all_its_vehicles() -> None:
-    law = TdePreview(TdeIsmcSmooth(_model(), _design(), 0.001).model, _design(), 0.001, rudder_rate_limit_deg_s=400.0)
+def test_the_plans_are_made_once_per_reference_and_a_batch_shares_them() -> None:
+    from firmware_py.control.laws import NominalModel, SmoothDesign, reference_plans
+
+    law = TdePreview(NominalModel(), SmoothDesign(), 0.001, rudder_rate_limit_deg_s=400.0)
     law.preview(get_reference("d"))
-    for k in range(3):
+    before = reference_plans.cache_info()
+    again = TdePreview(NominalModel(), SmoothDesign(), 0.001, rudder_rate_limit_deg_s=400.0)
+    again.preview(get_reference("d"))
+    assert reference_plans.cache_info().hits == before.hits + 1 and again.plans is law.plans
+    for k in range(3):  # five vehicles of a batch, at rest: the entry from rest serves them all
         law.step(np.zeros(5), np.zeros(5), 0.0, 0.0, 0.0, np.zeros(5), np.zeros(5, dtype=bool), k * 0.001)
-    assert len(law._planners) == 1 and law.plan.start == 0
-
-
-def _model():  # the nominal model of the controller
-    from firmware_py.control.laws import NominalModel
-
-    return NominalModel()
-
-
-def _design():
-    from firmware_py.control.laws import SmoothDesign
-
-    return SmoothDesign()
+    assert law.plan is law.plans[1] and law.plan.start == 0
 
 
 # --- the controller core plans when it starts tracking a generated reference ---------------------------------------
 
-def test_the_core_plans_at_tracking_entry_and_passes_the_reference_time() -> None:
+def test_the_core_plans_when_the_reference_is_selected_and_follows_it_from_the_entry() -> None:
     h = Harness(law="tde-preview")
+    h.cmd(ModeReq.ARM, Law.TDE_PREVIEW, Reference.C)
+    assert h.core.law.plans is not None  # the QP ran on the CTRL_CMD, before any tick tracks
+    h.step()
+    assert h.state is CtrlState.ARMED
     h.cmd(ModeReq.TRACK, Law.TDE_PREVIEW, Reference.C)
     h.step()
     assert h.state is CtrlState.TRACKING and isinstance(h.core.law, TdePreview)
@@ -113,7 +111,8 @@ def test_a_reference_change_while_tracking_plans_anew_and_setpoint_falls_back() 
     h.cmd(ModeReq.TRACK, Law.TDE_PREVIEW, Reference.D)
     h.step()
     law = h.core.law
-    assert law.spec == get_reference("d") and law.plan.start == 11  # from the reference time it changed at
+    assert law.spec == get_reference("d") and law.plan.start == 11  # the orbit from the reference time it changed at
+    assert len(law.plan.entry_command) == 0
     h.cmd(ModeReq.TRACK, Law.TDE_PREVIEW, Reference.SETPOINT)
     h.setpoint(5.0)
     h.step()
