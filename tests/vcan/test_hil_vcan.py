@@ -163,7 +163,6 @@ def lockstep_runs(vcan_channels: list[str], artifacts: Path) -> dict[Lockstep, L
         return {run: f.result() for run, f in futures.items()}
 
 
-@pytest.mark.parametrize("run", PAPER_RUNS, ids=[f"{r.reference}-{r.law}" for r in PAPER_RUNS])
 def test_lockstep_of_the_preview_law_on_a_generated_reference_equals_sim(
         lockstep_runs: dict[Lockstep, LockstepResult]) -> None:
     """tde-preview on vcan0, the controller generating (c) and planning once in its process, equals duav sim --wire
@@ -178,6 +177,7 @@ def test_lockstep_of_the_preview_law_on_a_generated_reference_equals_sim(
     assert got["e2e_errors"] == {} and "TRACKING" in got["controller_states"]
 
 
+@pytest.mark.parametrize("run", PAPER_RUNS, ids=[f"{r.reference}-{r.law}" for r in PAPER_RUNS])
 def test_lockstep_equals_sim(run: Lockstep, lockstep_runs: dict[Lockstep, LockstepResult]) -> None:
     res = lockstep_runs[run]
     got, want = res.got, res.want
