@@ -22,6 +22,7 @@ COMMANDS = {
     "hil": "hil.commands.hil",
     "robustness": "hil.commands.robustness",
     "bound": "hil.commands.bound",
+    "identify": "hil.commands.identify",
     "metrics": "hil.commands.metrics",
     "decode": "firmware_py.commands.decode",
     "busload": "firmware_py.commands.busload",
