@@ -21,6 +21,7 @@ COMMANDS = {
     "plant": "hil.commands.plant",
     "hil": "hil.commands.hil",
     "robustness": "hil.commands.robustness",
+    "bound": "hil.commands.bound",
     "identify": "hil.commands.identify",
     "metrics": "hil.commands.metrics",
     "decode": "firmware_py.commands.decode",

@@ -48,7 +48,7 @@ from firmware_py.config import ControllerSettings
 from firmware_py.control.excitation import Excitation
 from firmware_py.control.laws import ControlLaw
 from firmware_py.control.limits import limit_rudder
-from firmware_py.control.references import YawReference, evaluate, get_reference
+from firmware_py.control.references import ReferenceSpec, YawReference, evaluate, get_reference
 from firmware_py.wire import dbc
 from firmware_py.wire.codec import Accepted, Rejected, RejectReason
 from firmware_py.wire.messages import (
@@ -195,11 +195,18 @@ class ControllerCore:
             self.sysid_request = msg
             self._sysid_pending = True
         elif isinstance(msg, CtrlCmd):
+            fresh = msg.law != self.law_id or msg.reference is not self.reference
             self.mode_req, self.reference = msg.mode_req, msg.reference
             if msg.law != self.law_id:  # a fresh law; its first command is rate limited against the last sent
                 self.law_id = msg.law
                 self.law = self.settings.make_law(law_name(msg.law))
+            if fresh:  # a law that plans ahead plans now, before tracking starts (tde-preview: a QP, once)
+                self.law.preview(self._generated())
         return None
+
+    def _generated(self) -> ReferenceSpec | None:
+        """The reference the controller generates (CTRL_CMD REFERENCE A-D), or None for SETPOINT."""
+        return None if self.reference is Reference.SETPOINT else get_reference(self.reference.name.lower())
 
     def on_id_conflict(self, now_s: float) -> None:
         """A frame with one of this node's own identifiers came from another node."""
@@ -246,6 +253,7 @@ class ControllerCore:
             self.valid_streak = 0  # recovery counts frames received after the fault
         if state == CtrlState.TRACKING:
             self.law.reset()
+            self.law.preview(self._generated())  # made when the reference was selected: only picked here
             self.tracking_since_s = now_s
         if state != self.state:
             self.transitions.append((self.state, state))
@@ -353,8 +361,9 @@ class ControllerCore:
         if self.state is _TRACKING:  # (entered only with fresh valid feedback: ``feedback`` is set)
             fb: YawFeedback = self.feedback  # type: ignore[assignment]
             yaw_ref, yaw_rate_ref, yaw_acc_ref = self._reference(now_s)
+            t_ref = None if self.reference is Reference.SETPOINT else now_s - self.tracking_since_s
             raw = self.law.step(fb.yaw_deg, fb.yaw_rate_deg_s, yaw_ref, yaw_rate_ref, yaw_acc_ref, self.last_sent_deg,
-                                self.last_saturated)
+                                self.last_saturated, t_ref)
             if self.sysid is not None:  # the excitation, before the limits: they hold as on every command
                 raw += self.sysid.value(now_s - self.sysid_start_s)
                 self._sysid_latched = True

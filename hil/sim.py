@@ -9,6 +9,11 @@ the error the controller sees, ``e_k = psi_d,k - y_k`` (what crosses the bus in 
 scores the same), are reported beside them. The two differ where the IMU differs from the vehicle: a sensor lag,
 noise, quantisation, a transport delay. ``wire=True`` applies the CAN resolutions of the DBC exactly as the codec does
 (reference, feedback and command), so ``duav sim --wire`` equals a lockstep HIL run.
+
+``reference_source``: ``setpoint`` (the default) is the flight computer sending the reference as YAW_SETPOINT, one
+sample at a time (on the setpoint grid with ``wire``); ``generated`` is the controller generating it itself (CTRL_CMD
+REFERENCE A-D): exact, and known ahead, which the preview law (``tde-preview``) plans on. The error is scored on the
+reference as it crosses the bus in both (the plant node sends YAW_SETPOINT for scoring either way).
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from firmware_py.config import ControllerSettings
 from firmware_py.control.laws import ControlLaw
 from firmware_py.control.limits import RudderLimits, limit_rudder
 from firmware_py.control.quantise import quantise
-from firmware_py.control.references import ReferenceSpec, evaluate, get_reference
+from firmware_py.control.references import REFERENCE_SOURCES, ReferenceSpec, evaluate, get_reference
 from firmware_py.wire import dbc
 from hil import metrics as metrics_mod
 from hil.faults import Faults
@@ -109,13 +114,16 @@ def on_floats(batch: int, faults: Faults = Faults()) -> bool:
 
 def _loop(ctrl: ControlLaw, plant: YawPlant | FloatVehicle, limits: RudderLimits, ref: tuple, sent: object,
           sat: object, dt_s: float, progress: Callable[[int], None] | None,
-          excitation: Sequence[object] | None = None) -> tuple[list, list, list, list, list]:
+          excitation: Sequence[object] | None = None,
+          t_ref: Sequence[float] | None = None) -> tuple[list, list, list, list, list]:
     """The closed loop, written once: on floats (one vehicle, ``FloatVehicle``) or on arrays (the batch's rows,
     ``YawPlant``). Per sample k: measurement y_k and reference r_k into the law with the command sent at k - 1, the
     excitation e_k added to its raw command (as the controller adds it); the limits give the command u_k sent at k,
-    held by the plant on all four rudders for one sample."""
+    held by the plant on all four rudders for one sample. ``t_ref``: the reference's time of each sample when the
+    controller generates it (the law may plan on it), else None."""
     ref_yaw, ref_rate, ref_acc = ref
     n = len(ref_yaw)
+    times = [None] * n if t_ref is None else t_ref
     y_meas, r_meas, y_true, u_hist, sat_hist = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n, [False] * n
     every = max(1, n // 20)
     law, hold = ctrl.step, plant.step_alike
@@ -125,7 +133,7 @@ def _loop(ctrl: ControlLaw, plant: YawPlant | FloatVehicle, limits: RudderLimits
             y_meas[k] = yaw
             r_meas[k] = rate
             y_true[k] = plant.yaw_deg
-            raw = law(yaw, rate, ref_yaw[k], ref_rate[k], ref_acc[k], sent, sat)
+            raw = law(yaw, rate, ref_yaw[k], ref_rate[k], ref_acc[k], sent, sat, times[k])
             if excitation is not None:
                 raw = raw + excitation[k]
             sent, sat = limit_rudder(raw, sent, limits, dt_s)
@@ -149,6 +157,7 @@ def closed_loop(
     faults: Faults = Faults(),
     progress: Callable[[float], None] | None = None,
     floats: bool | None = None,
+    reference_source: str = "setpoint",
     excitation_deg: npt.NDArray[np.float64] | None = None,
 ) -> Trajectories:
     """``law`` on the batch of references ``specs`` for ``n_steps`` samples (faults may carry one value per run).
@@ -161,6 +170,8 @@ def closed_loop(
     chooses, unless ``floats`` says which. The law (``settings.make_law``) and the limits are the same code either
     way.
     """
+    if reference_source not in REFERENCE_SOURCES:
+        raise ValueError(f"reference_source must be one of {', '.join(REFERENCE_SOURCES)}, got {reference_source!r}")
     N, B = n_steps, len(specs)
     limits = settings.rudder_limits()
     if wire:
@@ -168,9 +179,19 @@ def closed_loop(
         params = wire_feedback(params)
     t = np.arange(N) * dt_s
     evaluated = {spec: evaluate(spec, t) for spec in dict.fromkeys(specs)}  # each reference once (a Monte Carlo batch
-    ref = tuple(np.stack(x, axis=1) for x in zip(*(evaluated[s] for s in specs), strict=True))  # repeats its own)
-    if wire:
-        ref = wire_reference(ref)
+    exact = tuple(np.stack(x, axis=1) for x in zip(*(evaluated[s] for s in specs), strict=True))  # repeats its own)
+    scored = wire_reference(exact) if wire else exact  # the reference as YAW_SETPOINT carries it
+    generated = reference_source == "generated"
+    ref = exact if generated else scored  # a generated reference is the controller's own: exact
+    t_ref = t.tolist() if generated else None  # and the law knows its time (tde-preview plans on it)
+
+    def make_law(batch: Sequence[ReferenceSpec]) -> ControlLaw:
+        ctrl = settings.make_law(law, dt_s)
+        if generated and ctrl.uses_preview:
+            if len(set(batch)) != 1:
+                raise ValueError(f"{law} plans one reference per batch of arrays; simulate() runs each alone")
+            ctrl.preview(batch[0])
+        return ctrl
     kinds = (float, float, float, float, bool)  # the histories: measured yaw and rate, true yaw, command, saturated
     excite = None if excitation_deg is None else np.broadcast_to(
         np.asarray(excitation_deg, dtype=float).reshape(N, -1), (N, B))
@@ -187,8 +208,8 @@ def closed_loop(
                 def part(k: int, b: int = b) -> None:
                     if progress is not None:
                         progress((b * N + k) / (B * N))
-                runs.append(_loop(settings.make_law(law, dt_s), vehicle, limits, tuple(x[:, b].tolist() for x in ref),
-                                  0.0, False, dt_s, part, None if excite is None else excite[:, b].tolist()))
+                runs.append(_loop(make_law([specs[b]]), vehicle, limits, tuple(x[:, b].tolist() for x in ref), 0.0,
+                                  False, dt_s, part, None if excite is None else excite[:, b].tolist(), t_ref))
             histories = [np.stack([np.fromiter(run[i], kind, N) for run in runs], axis=1)
                          for i, kind in enumerate(kinds)]
         else:
@@ -197,12 +218,12 @@ def closed_loop(
             def whole(k: int) -> None:
                 if progress is not None:
                     progress(k / N)
-            run = _loop(settings.make_law(law, dt_s), plant, limits, ref, np.zeros(B), np.zeros(B, dtype=bool), dt_s,
-                        whole, excite)
+            run = _loop(make_law(specs), plant, limits, ref, np.zeros(B), np.zeros(B, dtype=bool), dt_s, whole, excite,
+                        t_ref)
             histories = [np.array(rows, dtype=kind).reshape(N, B) for rows, kind in zip(run, kinds, strict=True)]
     if progress is not None:
         progress(1.0)
-    return Trajectories(t, ref[0], *histories)
+    return Trajectories(t, scored[0], *histories)
 
 
 def simulate(
@@ -216,6 +237,7 @@ def simulate(
     wire: bool = False,
     faults: Faults = Faults(),
     progress: Callable[[float], None] | None = None,
+    reference_source: str = "setpoint",
 ) -> list[RunRecord]:
     """Run ``law`` on each reference (batched); ``duration_s`` overrides every reference's horizon.
 
@@ -225,7 +247,7 @@ def simulate(
     specs = [get_reference(r) if isinstance(r, str) else r for r in references]
     n_steps = [round((duration_s if duration_s is not None else s.horizon_s) / dt_s) for s in specs]
     traj = closed_loop(law, specs, params, settings, n_steps=max(n_steps), dt_s=dt_s, wire=wire, faults=faults,
-                       progress=progress)
+                       progress=progress, reference_source=reference_source)
     out = []
     for b, (spec, n) in enumerate(zip(specs, n_steps, strict=True)):
         yt = traj.yaw_true_deg[:n, b]

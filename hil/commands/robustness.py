@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from firmware_py.argtypes import choices_or_all, number
-from firmware_py.control.references import REFERENCE_NAMES
+from firmware_py.control.references import REFERENCE_NAMES, REFERENCE_SOURCES
 from firmware_py.wire.messages import LAW_NAMES
 from hil.plant import PLANT_NAMES
 
@@ -30,6 +30,12 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                    help="seed of the draws and of the sensor noise (default: 0)")
     p.add_argument("--spread", type=number(0, 0.95, unit="(relative)"), default=0.5, metavar="X",
                    help="half-width of the uniform scale around 1, 0 to 0.95 (default: 0.5, i.e. ±50 %%)")
+    p.add_argument("--reference-source", choices=REFERENCE_SOURCES, default="setpoint",
+                   help="setpoint: the reference arrives as YAW_SETPOINT, a sample at a time (default); generated: "
+                   "the controller generates it (CTRL_CMD REFERENCE A-D) and knows it ahead: tde-preview plans on it")
+    p.add_argument("--bound", action="store_true",
+                   help="also the RMSE percentiles as multiples of the bound (duav bound) on the nominal plant at the "
+                   "law's median control TV")
     p.add_argument("--json", action="store_true", help="print one JSON object (a list of them for several laws)")
     p.add_argument("--plot", metavar="DIR", help="write an RMSE histogram per law (robustness_<law>.png) to DIR")
     p.set_defaults(func=_do_robustness)
@@ -40,6 +46,8 @@ def _do_robustness(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
+    import numpy as np
+
     from hil.progress import Progress
     from hil.robustness import robustness
 
@@ -48,8 +56,18 @@ def _do_robustness(args: argparse.Namespace) -> int:
     for i, law in enumerate(args.law):
         t0 = time.perf_counter()
         results.append(robustness(law, args.plant, args.reference, draws=args.draws, seed=args.seed,
-                                  spread=args.spread, progress=bar.part(i, law)))
+                                  spread=args.spread, progress=bar.part(i, law),
+                                  reference_source=args.reference_source))
         print(f"{law}: {args.draws} draws in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    if args.bound:
+        from firmware_py.control.references import get_reference
+        from hil.bound import solve
+        from hil.plant import plant_params
+
+        for r in results:
+            tv = float(np.median(r.control_tv_deg))
+            b = solve(get_reference(args.reference), plant_params(args.plant), tv_budget_deg=tv)
+            r.bound_rmse_deg = b.metrics.rmse
     if args.json:
         objects = [r.as_dict() for r in results]
         print(json.dumps(objects[0] if len(objects) == 1 else objects))
