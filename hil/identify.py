@@ -69,7 +69,7 @@ from firmware_py.wire.messages import (
     SysidSignal,
     YawFeedback,
 )
-from hil.plant import N_RUDDERS, PlantParams, continuous_matrices
+from hil.plant import N_RUDDERS, PlantParams, channel_matrices
 
 Array = npt.NDArray[np.float64]
 MIN_WINDOW_S = 5.0  # shorter than a few time constants of the slowest mode (about 2 s) identifies nothing
@@ -82,7 +82,6 @@ MAX_DELAY_SAMPLES = 10
 POOR_RELATIVE_STDERR = 0.10
 DELAY_MARGIN_CHI2 = 10.0  # the runner-up delay must cost this much more (a likelihood ratio of e^5)
 LAG_GRID_S = np.geomspace(0.02, 50.0, 41)  # start values of T_delta
-TAYLOR_ORDER = 12
 START_DECIMATION = 5
 COARSE_TOLERANCE, FINE_TOLERANCE = 1e-6, 1e-10  # the delay search, then the best delay's fit
 VALID = int(FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID)
@@ -291,24 +290,12 @@ def record_from_trajectories(dt_s: float, sent_deg: Array, yaw_deg: Array, yaw_r
 # --- the model --------------------------------------------------------------------------------------------------
 
 def zoh(k: float, q: float, p: float, lag_s: float, dt_s: float) -> tuple[Array, Array]:
-    """(Ad, Bd) of one channel, as ``hil.plant.channel_matrices`` (the exponential of the augmented matrix
-    [[A, B], [0, 0]] dt), computed in numpy: scaling and squaring with a Taylor series of order ``TAYLOR_ORDER``
-    (the scaled matrix has norm below 1/16, so the remainder is below 1e-20). ``scipy.linalg.expm`` gives the same
-    to rounding (a test checks it) but goes through LAPACK calls that cost milliseconds each where OpenBLAS threads
-    contend for a busy CPU, and the fit needs one per evaluation."""
-    A, B, _ = continuous_matrices(PlantParams(k_deg_s2_per_deg=k, q_per_s=q, p_per_s2=p, lag_time_constant_s=lag_s))
-    m = np.zeros((4, 4))
-    m[:3, :3], m[:3, 3:] = A * dt_s, B * dt_s
-    norm = float(np.max(np.sum(np.abs(m), axis=0)))
-    squarings = max(0, math.ceil(math.log2(norm * 16))) if norm > 0 else 0
-    m /= 2.0 ** squarings
-    e, term = np.eye(4), np.eye(4)
-    for i in range(1, TAYLOR_ORDER + 1):
-        term = term @ m / i
-        e = e + term
-    for _ in range(squarings):
-        e = e @ e
-    return e[:3, :3], e[:3, 3:]
+    """(Ad, Bd) of one channel: the plant's own discretisation (``hil.plant.channel_matrices``, scipy's matrix
+    exponential of the augmented matrix). One call per evaluation of the fit: with OpenBLAS on one thread (``duav``
+    and the test suite set it), a few tens of microseconds."""
+    params = PlantParams(k_deg_s2_per_deg=k, q_per_s=q, p_per_s2=p, lag_time_constant_s=lag_s)
+    _, _, _, ad, bd = channel_matrices(params, dt_s)
+    return ad, bd
 
 
 def simulate(theta: Array, dt_s: float, v: Array) -> tuple[Array, Array]:

@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import os
+
+# The harness's linear algebra is tiny (4x4 matrix exponentials): OpenBLAS threads only wait for a busy core (the
+# systemd phase's VM runs beside the host tests), 200 times slower; ``duav`` sets the same for its own processes.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import sys
 from pathlib import Path
 

@@ -32,18 +32,6 @@ from tests.unit.sysid_logs import excitation_run, frames_of
 VALID = FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID
 
 
-@pytest.mark.parametrize(("k", "q", "p", "lag"), [(-0.501, -0.46975, -0.1905, 1.0), (0.3, 0.2, 0.4, 0.05),
-                                                  (-40.0, -20.0, -300.0, 20.0)])
-@pytest.mark.parametrize("dt", [0.001, 0.005, 0.1, 2.0])
-def test_the_fits_discretisation_is_the_plants(k: float, q: float, p: float, lag: float, dt: float) -> None:
-    _, _, _, ad, bd = channel_matrices(PlantParams(k_deg_s2_per_deg=k, q_per_s=q, p_per_s2=p,
-                                                   lag_time_constant_s=lag), dt)
-    mine_ad, mine_bd = idf.zoh(k, q, p, lag, dt)
-    scale = max(1.0, float(np.max(np.abs(ad))))
-    assert np.max(np.abs(mine_ad - ad)) <= 1e-12 * scale and np.max(np.abs(mine_bd - bd)) <= 1e-12 * max(
-        1.0, float(np.max(np.abs(bd))))
-
-
 def test_the_model_is_the_plant_on_the_grid_of_a_lockstep_log() -> None:
     """YawPlant (four channels, all rudders alike, a transport delay) against ``simulate`` on the record's grid:
     the command in effect at sample k is the one sent at k - 1, and the model's delay is the plant's."""
