@@ -15,7 +15,8 @@ tick's parts one by one in the same loop (``time.perf_counter``: they are a few 
 frames), law, limits, encode, send. ``realtime`` runs the task on its own deadlines (``run_timer``, autostart, no
 plant: FAILSAFE neutral frames, the summary's lateness histogram) for the given seconds. ``sysid`` compares the tick
 with a system-identification excitation running (a chirp) against the same tick without one, two controllers
-alternating in one loop on the same frames.
+alternating in one loop on the same frames; ``laws`` the tick of ``tde-preview`` against ``tde-ismc-smooth``'s
+the same way, the controller generating reference (c).
 
 ``crossover`` (``duav bench --crossover``) times the simulator's closed loop on floats (one vehicle per loop) and on
 arrays (the batch) for batches of B references, each draw its own true plant as in ``duav robustness``: where the
@@ -161,18 +162,17 @@ def tick_cost(ticks: int = 20000, settings: config.ControllerSettings | None = N
             "baseline": BASELINE, "parts_us": {k: float(np.median(v[WARM_UP:])) for k, v in parts.items()}}
 
 
-def sysid_cost(ticks: int = 20000, signal: str = "chirp",
-               progress: Callable[[float], None] | None = None) -> dict[str, object]:
-    """The tick with a system-identification excitation running against the same tick without one: two controllers
-    in one loop, fed the same frames, their ticks alternating in order, in thread CPU time."""
+def _alternating(extras: tuple[dict[str, object], dict[str, object]], reference: Reference, ticks: int, name: str,
+                 progress: Callable[[float], None] | None) -> tuple[list[list[float]], list[ControllerNode], list[int]]:
+    """Two controllers in one loop, fed the same frames, their ticks alternating in order, in thread CPU time: the
+    cost of each tick, the nodes, and how many ticks each ran an excitation."""
     base = {"rudder_limit_deg": 40.95, "rudder_rate_limit_deg_s": 1e4}
-    exc = {"sysid_signal": signal, "sysid_start_s": 0.0, "sysid_duration_s": 409.5}  # runs for all the ticks
-    nodes = [ControllerNode(can.Bus(interface="virtual", channel=f"bench-sysid-{i}"), config.build(**base, **extra))
-             for i, extra in enumerate(({}, exc))]
-    plants = [can.Bus(interface="virtual", channel=f"bench-sysid-{i}") for i in range(2)]
+    nodes = [ControllerNode(can.Bus(interface="virtual", channel=f"bench-{name}-{i}"), config.build(**base, **extra))
+             for i, extra in enumerate(extras)]
+    plants = [can.Bus(interface="virtual", channel=f"bench-{name}-{i}") for i in range(2)]
     encoders = [Encoder(), Encoder()]
     for bus, e, node in zip(plants, encoders, nodes, strict=True):
-        bus.send(e.encode_can(CtrlCmd(ModeReq.TRACK, Law[node.core.law_id.name], Reference.SETPOINT)))
+        bus.send(e.encode_can(CtrlCmd(ModeReq.TRACK, Law[node.core.law_id.name], reference)))
     cost_us: list[list[float]] = [[], []]
     active = [0, 0]
     t = time.monotonic()
@@ -196,12 +196,31 @@ def sysid_cost(ticks: int = 20000, signal: str = "chirp",
             progress(k / ticks)
     if progress is not None:
         progress(1.0)
-    states = [n.core.state.name for n in nodes]
     for b in (*plants, *(n.endpoint.bus for n in nodes)):
         b.shutdown()
+    return cost_us, nodes, active
+
+
+def sysid_cost(ticks: int = 20000, signal: str = "chirp",
+               progress: Callable[[float], None] | None = None) -> dict[str, object]:
+    """The tick with a system-identification excitation running against the same tick without one."""
+    exc = {"sysid_signal": signal, "sysid_start_s": 0.0, "sysid_duration_s": 409.5}  # runs for all the ticks
+    cost_us, nodes, active = _alternating(({}, exc), Reference.SETPOINT, ticks, "sysid", progress)
     without, with_ = _p(cost_us[0][WARM_UP:]), _p(cost_us[1][WARM_UP:])
-    return {"signal": signal, "ticks": ticks, "states": states, "ticks_with_excitation": active[1],
-            "tick_us": without, "tick_sysid_us": with_, "ratio": with_["p50"] / without["p50"]}
+    return {"signal": signal, "ticks": ticks, "states": [n.core.state.name for n in nodes],
+            "ticks_with_excitation": active[1], "tick_us": without, "tick_sysid_us": with_,
+            "ratio": with_["p50"] / without["p50"]}
+
+
+def law_cost(ticks: int = 20000, laws: tuple[str, str] = ("tde-ismc-smooth", "tde-preview"),
+             progress: Callable[[float], None] | None = None) -> dict[str, object]:
+    """Two laws' ticks against each other, the controller generating reference (c) (CTRL_CMD REFERENCE C: the
+    preview law follows its plan, made on the CTRL_CMD, within the warm-up): p50 and p99 of each, their ratios."""
+    cost_us, nodes, _ = _alternating(tuple({"law": law} for law in laws), Reference.C, ticks,  # type: ignore[arg-type]
+                                     "laws", progress)
+    a, b = _p(cost_us[0][WARM_UP:]), _p(cost_us[1][WARM_UP:])
+    return {"laws": list(laws), "reference": "C", "ticks": ticks, "states": [n.core.state.name for n in nodes],
+            "tick_us": {laws[0]: a, laws[1]: b}, "ratio_p50": b["p50"] / a["p50"], "ratio_p99": b["p99"] / a["p99"]}
 
 
 def realtime(seconds: float, settings: config.ControllerSettings | None = None) -> dict[str, object]:
@@ -220,6 +239,7 @@ def run(ticks: int, realtime_s: float, rate_hz: float = 1000.0, progress: Callab
     settings = settings or config.build()
     out = tick_cost(ticks, progress=progress)
     out["sysid"] = sysid_cost(ticks)
+    out["laws"] = law_cost(ticks)
     out["realtime"] = realtime(realtime_s, replace(settings, rate_hz=rate_hz)) if realtime_s > 0 else None
     return out
 
