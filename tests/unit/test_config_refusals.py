@@ -153,7 +153,7 @@ def test_a_file_is_read_into_flat_keys(tmp_path: Path) -> None:
 @pytest.mark.parametrize(("text", "message"), [
     ("[controller]\nrate_hz = \n", r"config file .*c\.toml is not valid TOML: "),
     ("[other]\nx = 1\n", r"unknown section \[other\] in .*c\.toml: allowed are controller, realtime, limits, model, "
-                         r"gains, smooth, sysid"),
+                         r"gains, smooth, preview, sysid"),
     ("controller = 5\n", r"controller = 5 in .*c\.toml: controller must be a section \[controller\] of keys, not a "
                          r"value"),
     ("[limits]\nrate_hz = 100\n", r"unknown key 'rate_hz' in \[limits\] of .*c\.toml \(it belongs in "

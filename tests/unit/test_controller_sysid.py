@@ -53,7 +53,7 @@ def test_the_limits_hold_and_the_law_is_given_the_command_sent_with_the_excitati
     for i in range(DURATION_TICKS):
         h.setpoint(5.0)
         r = h.step(yaw=1.0 + 0.001 * i)
-        assert recorder.calls[-1][5:] == (last, last_sat)  # tau(t - L): the command actually sent
+        assert recorder.calls[-1][5:] == (last, last_sat, None)  # tau(t - L): the command actually sent (SETPOINT)
         assert abs(r.rudder_deg) <= 3.0
         last, last_sat = r.rudder_deg, r.saturated
         assert h.core.sysid_start_s == 100.0 + start / 1024
