@@ -3,8 +3,9 @@ computer requesting a 20 s chirp of 5 deg while tde-ismc-smooth tracks, ``candum
 the model fitted from that candump log meets the acceptance on the realistic plant.
 
 Run through ``python -m testbed.vcan_runner -- python -m pytest -m vcan tests/vcan/test_identify_vcan.py``. In the
-TCG guest Python is 17-27x slower than on the host, so the run is at 200 Hz (4400 lockstep steps: about a minute
-there); the realistic plant's one-sample transport delay is then 5 ms, and the fit's tolerances are the issue's.
+TCG guest Python is 17-27x slower than on the host, so the run is at 100 Hz (2200 lockstep steps: about a minute
+there; the chirp's 5 Hz is a tenth of the Nyquist frequency); the realistic plant's one-sample transport delay is then
+10 ms, and the fit's tolerances are the issue's.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from testbed import forkserver
 from tests.vcan.test_hil_vcan import ROOT, duav, hil_json, watching
 
 pytestmark = pytest.mark.vcan
-RATE_HZ = 200.0
+RATE_HZ = 100.0
 SYSID = "chirp:amplitude_deg=5,f_start_hz=0.05,f_end_hz=5,duration_s=20,start_s=1"
 TOLERANCE = {"k": 0.03, "q": 0.15, "p": 0.15, "rudder_lag_s": 0.05}
 ARTIFACTS = ROOT / "out" / "vcan-tests"
