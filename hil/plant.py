@@ -175,7 +175,7 @@ class YawPlant:
         self.applied_deg = np.zeros((*self.batch_shape, N_RUDDERS))
         self.steps = 0
         self._rng = np.random.default_rng(self.params.seed)
-        self._history: deque[tuple[Array, Array]] = deque()
+        self._history: deque[tuple[Array, Array]] = deque(maxlen=self.delay_samples + 1)  # the transport delay
         self.measurement = self._measure()
 
     @property
@@ -228,9 +228,7 @@ class YawPlant:
         m = (yaw, rate)
         if self.delay_samples == 0:
             return m
-        self._history.append(m)
-        if len(self._history) > self.delay_samples + 1:
-            self._history.popleft()
+        self._history.append(m)  # the oldest of the last delay + 1 measurements is what the controller gets now
         return self._history[0]
 
 
@@ -286,7 +284,7 @@ class FloatVehicle:
         self.yaw_deg = 0.0  # the true yaw psi = sum of the four components psi*_i [deg]
         self.applied_deg = 0.0
         self.steps = 0
-        self._history: deque[tuple[float, float]] = deque()
+        self._history: deque[tuple[float, float]] = deque(maxlen=self.delay_samples + 1)  # the transport delay
         self.measurement = self._measure()
 
     @property
@@ -338,7 +336,5 @@ class FloatVehicle:
         m = (yaw, rate)
         if self.delay_samples == 0:
             return m
-        self._history.append(m)
-        if len(self._history) > self.delay_samples + 1:
-            self._history.popleft()
+        self._history.append(m)  # the oldest of the last delay + 1 measurements is what the controller gets now
         return self._history[0]
