@@ -6,8 +6,9 @@ import argparse
 import sys
 
 from firmware_py.argtypes import choices_or_all, number
-from firmware_py.control.references import REFERENCE_NAMES, REFERENCE_SOURCES
+from firmware_py.control.references import REFERENCE_NAMES
 from firmware_py.wire.messages import LAW_NAMES
+from hil.commands import add_reference_source
 from hil.plant import PLANT_NAMES
 
 HELP = "hardware-in-the-loop run: plant and controller on one bus, recorded and scored"
@@ -29,9 +30,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--law", type=choices_or_all(LAW_NAMES), default=list(DEFAULT_LAWS),
                    help=f"{', '.join(LAW_NAMES)}, a comma list (one run each, in turn), or all (default: the paper's "
                    f"law beside the smooth one, {','.join(DEFAULT_LAWS)})")
-    p.add_argument("--reference-source", choices=REFERENCE_SOURCES, default="setpoint",
-                   help="setpoint: the plant node sends the reference as YAW_SETPOINT (default); generated: its "
-                   "CTRL_CMD asks the controller to generate the reference (tde-preview then plans ahead)")
+    add_reference_source(p)
     p.add_argument("--plant", choices=PLANT_NAMES, default="paper", help="plant (default: paper)")
     p.add_argument("--lockstep", action="store_true",
                    help="plant is the time master (deterministic; equals duav sim --wire)")

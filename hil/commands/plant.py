@@ -7,8 +7,9 @@ import argparse
 import can.cli
 
 from firmware_py.argtypes import number
-from firmware_py.control.references import REFERENCE_NAMES, REFERENCE_SOURCES
+from firmware_py.control.references import REFERENCE_NAMES
 from firmware_py.wire.messages import LAW_NAMES
+from hil.commands import add_reference_source
 from hil.plant import PLANT_NAMES
 
 HELP = "simulate the vehicle, IMU, servos and flight computer on a CAN bus (the HIL partner)"
@@ -36,10 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plant", choices=PLANT_NAMES, default="paper", help="plant (default: paper)")
     p.add_argument("--reference", choices=REFERENCE_NAMES, default="c", help="reference (default: c)")
     p.add_argument("--law", choices=LAW_NAMES, default="tde-ismc", help="law requested by CTRL_CMD (default: tde-ismc)")
-    p.add_argument("--reference-source", choices=REFERENCE_SOURCES, default="setpoint",
-                   help="setpoint: CTRL_CMD REFERENCE SETPOINT, the reference sent as YAW_SETPOINT (default); "
-                   "generated: CTRL_CMD asks the controller to generate the reference itself (the setpoints are "
-                   "still sent, for the record)")
+    add_reference_source(p)
     p.add_argument("--duration", type=number(0, MAX_DURATION_S, low_open=True, unit="s"), metavar="S",
                    help="simulated seconds (default: the reference's horizon)")
     p.add_argument("--setpoint-every", type=number(1, 1000, integer=True), metavar="N",

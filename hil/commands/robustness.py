@@ -6,8 +6,9 @@ import argparse
 import sys
 
 from firmware_py.argtypes import choices_or_all, number
-from firmware_py.control.references import REFERENCE_NAMES, REFERENCE_SOURCES
+from firmware_py.control.references import REFERENCE_NAMES
 from firmware_py.wire.messages import LAW_NAMES
+from hil.commands import add_reference_source
 from hil.plant import PLANT_NAMES
 
 HELP = "Monte Carlo robustness: each law on true plants whose K, Q, P are scaled at random"
@@ -30,9 +31,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                    help="seed of the draws and of the sensor noise (default: 0)")
     p.add_argument("--spread", type=number(0, 0.95, unit="(relative)"), default=0.5, metavar="X",
                    help="half-width of the uniform scale around 1, 0 to 0.95 (default: 0.5, i.e. ±50 %%)")
-    p.add_argument("--reference-source", choices=REFERENCE_SOURCES, default="setpoint",
-                   help="setpoint: the reference arrives as YAW_SETPOINT, a sample at a time (default); generated: "
-                   "the controller generates it (CTRL_CMD REFERENCE A-D) and knows it ahead: tde-preview plans on it")
+    add_reference_source(p)
     p.add_argument("--bound", action="store_true",
                    help="also the RMSE percentiles as multiples of the bound (duav bound) on the nominal plant at the "
                    "law's median control TV")

@@ -6,8 +6,9 @@ import argparse
 import sys
 
 from firmware_py.argtypes import choices_or_all, number
-from firmware_py.control.references import REFERENCE_NAMES, REFERENCE_SOURCES
+from firmware_py.control.references import REFERENCE_NAMES
 from firmware_py.wire.messages import LAW_NAMES
+from hil.commands import add_reference_source
 from hil.plant import PLANT_NAMES
 
 HELP = "simulate the laws on the paper's references without a bus (Tables 1–2, Figs. 3–18)"
@@ -39,9 +40,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                    help=f"sample rate of the controller and the plant (default: {1 / DT_S:g}, the paper's 1 ms)")
     p.add_argument("--wire", action="store_true",
                    help="apply the CAN resolutions exactly as the codec does (what a lockstep HIL run sees)")
-    p.add_argument("--reference-source", choices=REFERENCE_SOURCES, default="setpoint",
-                   help="setpoint: the reference arrives as YAW_SETPOINT, a sample at a time (default); generated: "
-                   "the controller generates it (CTRL_CMD REFERENCE A-D) and knows it ahead: tde-preview plans on it")
+    add_reference_source(p)
     p.add_argument("--bound", action="store_true",
                    help="also each run's RMSE as a multiple of the bound at its own control TV (duav bound; a QP per "
                    "run, about a second each)")
