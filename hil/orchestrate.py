@@ -252,8 +252,11 @@ def run_hil(run: HilRun) -> HilResult:
     return result
 
 
-def default_interface() -> str:
-    """socketcan where the kernel has a usable vcan0 (creating it when permitted), else the virtual bus."""
-    from hil.vcan_runner import ensure_vcan_native
+def default_interface(channel: str) -> str:
+    """socketcan where ``channel`` is a CAN link that is up (python-can's own detection, ``ip -json link``), else
+    the embedded virtual bus. Nothing is created here: making vcan0 needs root and is the user's (or the README
+    demo's) step."""
+    import can
 
-    return "socketcan" if ensure_vcan_native() else "virtual"
+    up = {c["channel"] for c in can.detect_available_configs(interfaces=["socketcan"])}
+    return "socketcan" if channel in up else "virtual"

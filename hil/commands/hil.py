@@ -21,10 +21,10 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         description="Start the plant and the controller (separate OS processes on socketcan; threads of this "
         "process on the virtual bus), record every frame, stop both cleanly, then decode the recording and "
         "report RMSE, ITAE, control TV, frame counts and rates, E2E errors, feedback->command latency and "
-        "the controller states seen. Default interface: socketcan on vcan0 where the kernel has vcan, else "
-        "the embedded virtual bus.")
+        "the controller states seen. Default interface: socketcan where --channel is a CAN link that is up "
+        "(ip link), else the embedded virtual bus.")
     p.add_argument("--interface", choices=("socketcan", "virtual"),
-                   help="bus (default: socketcan if vcan0, else virtual)")
+                   help="bus (default: socketcan if --channel is a CAN link that is up, else virtual)")
     p.add_argument("--channel", default="vcan0", help="socketcan channel (default: vcan0)")
     p.add_argument("--reference", choices=REFERENCE_NAMES, default="c", help="reference (default: c)")
     p.add_argument("--law", type=choices_or_all(LAW_NAMES), default=list(DEFAULT_LAWS),
@@ -74,7 +74,7 @@ def _do_hil(args: argparse.Namespace) -> int:
         from firmware_py import config
 
         config.build(Path(args.config))  # refuse a bad configuration before starting anything
-    interface = args.interface or default_interface()
+    interface = args.interface or default_interface(args.channel)
     setup_logging()
     several = len(args.law) > 1
     results, code = [], 0

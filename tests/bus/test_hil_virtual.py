@@ -33,6 +33,28 @@ def test_lockstep_on_virtual_bus_equals_sim_wire(tmp_path: Path, reference: str,
     assert log == tmp_path / "run.log" and result.log_error is None
 
 
+def test_duav_hil_without_an_interface_runs_on_the_virtual_bus_where_the_channel_is_no_can_link() -> None:
+    """The default a user gets on a machine without SocketCAN (this one, CI): no --interface, the embedded bus."""
+    out = subprocess.run([sys.executable, "-m", "duav", "hil", "--channel", "duavnone0", "--law", "tde-ismc",
+                          "--lockstep", "--duration", "0.1", "--json"], capture_output=True, text=True, cwd=ROOT,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    doc = json.loads(out.stdout)
+    assert doc["interface"] == "virtual" and doc["samples"] == 100
+
+
+def test_the_default_interface_is_socketcan_where_python_can_finds_the_channel_up(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import can
+
+    from hil.orchestrate import default_interface
+
+    monkeypatch.setattr(can, "detect_available_configs",
+                        lambda interfaces: [{"interface": "socketcan", "channel": "can0"}])
+    assert default_interface("can0") == "socketcan"
+    assert default_interface("vcan0") == "virtual"
+
+
 def test_duav_hil_json_metrics_and_decode_cli(tmp_path: Path) -> None:
     log = tmp_path / "run.log"
     cli = [sys.executable, "-m", "duav"]

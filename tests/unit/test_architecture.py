@@ -52,3 +52,37 @@ def test_duav_help_lists_every_command_and_each_has_help() -> None:
         assert re.search(rf"^\s+{name}\b", out, re.M), name
         sub = subprocess.run([sys.executable, "-m", "duav", name, "--help"], capture_output=True, text=True)
         assert sub.returncode == 0 and f"usage: duav {name}" in sub.stdout, name
+
+
+def _first_party_imports(path: Path) -> list[tuple[int, str]]:
+    """Every first-party module ``path`` imports, at any depth (the lazy imports inside functions included)."""
+    import ast
+
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found += [(node.lineno, node.module)] + [(node.lineno, f"{node.module}.{a.name}") for a in node.names]
+    return [(line, name) for line, name in found if name.split(".")[0] in ("firmware_py", "hil", "duav")]
+
+
+def test_every_import_of_the_wheel_names_a_module_or_name_that_exists() -> None:
+    """A subcommand imports its modules only when it runs, so a lazy import of a module that moved away (the VM
+    runner, out of hil/) fails only in the one command that reaches it: every such import is resolved here."""
+    import importlib
+    import importlib.util
+
+    def exists(name: str) -> bool:
+        try:
+            if importlib.util.find_spec(name) is not None:
+                return True
+        except ModuleNotFoundError:  # its parent is missing, or a module, not a package
+            pass
+        parent, _, attr = name.rpartition(".")  # ``from pkg.mod import name``: a name of the module
+        return bool(parent) and exists(parent) and hasattr(importlib.import_module(parent), attr)
+
+    paths = [ROOT / "duav.py", *sorted((ROOT / "firmware_py").rglob("*.py")), *sorted((ROOT / "hil").rglob("*.py"))]
+    missing = [f"{path.relative_to(ROOT)}:{line}: {name}" for path in paths
+               for line, name in _first_party_imports(path) if not exists(name)]
+    assert missing == [], missing
