@@ -148,6 +148,13 @@ class Beside:
             self.proc.wait()
 
 
+def host_workers() -> list[str]:
+    """pytest-xdist's workers for the host tests, one per CPU (measured on 2 cores: 159 s against 230 s in one
+    process); a machine with one CPU runs them in this process."""
+    cpus = os.cpu_count() or 1
+    return ["-n", str(cpus)] if cpus > 1 else []
+
+
 def test(args: argparse.Namespace) -> int:
     phases: dict[str, float] = {}
     t0 = time.monotonic()
@@ -155,8 +162,8 @@ def test(args: argparse.Namespace) -> int:
     phases["install_s"] = time.monotonic() - t0
     totals: dict[str, int] = {}
     systemd_argv = [sys.executable, "-m", "testbed.systemd_runner", "--timeout", str(args.systemd_timeout)]
-    # the systemd phase's VM runs beside the host tests (measured: neither slower, 3 minutes saved), never beside
-    # the vcan tests, whose real-time runs need the guest's CPU
+    # the systemd phase's one-vCPU VM runs beside the host tests (measured on 2 cores: 260 s beside them, which
+    # took 282 s, against 246 s alone), never beside the vcan tests, whose real-time runs need the guest's CPU
     beside = None if args.systemd_serial else Beside(systemd_argv)
     if beside is not None:
         say("the systemd phase runs beside the host tests (its output follows them)")
@@ -164,7 +171,7 @@ def test(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     try:
         host_code, host = run_pytest([sys.executable, "-m", "pytest", "-m", "not vcan", "-q",
-                                      "-p", "no:cacheprovider"])
+                                      "-p", "no:cacheprovider", *host_workers()])
     except KeyboardInterrupt:
         if beside is not None:
             beside.kill()

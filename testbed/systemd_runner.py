@@ -78,7 +78,9 @@ GENERATOR = "duav-ci-generator"
 TEST_UNIT = "duav-ci.service"
 TEST_TARGET = "duav-ci.target"
 SYSTEM_PYTHON = "/usr/bin/python3"
-VM_CPUS = 2
+#: one vCPU: the phase runs beside the host tests, and a two-vCPU TCG guest next to a busy host stalls (measured:
+#: the unit's `systemctl enable` reload 155 s beside the host tests, 8 s alone; with one vCPU beside them, 11 s)
+VM_CPUS = 1
 VM_MEMORY = "2G"
 STEPS = ("install", "enable", "starts-on-can0", "ready", "watchdog", "kill", "stop", "broken-config")
 RATE_HZ = 50

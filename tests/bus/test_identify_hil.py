@@ -68,6 +68,23 @@ def test_the_model_identified_from_the_recording_meets_the_acceptance(recording:
     assert doc["validation"]["vaf_yaw_rate_pct"] > 99.9 and doc["poorly_identified"] == []
 
 
+def test_the_same_run_as_a_blf_gives_the_same_estimate(recording: Path, tmp_path: Path) -> None:
+    """duav identify reads python-can's binary writer as it reads candump: the recording rewritten as the .blf
+    that ``duav hil --log run.blf`` keeps gives the candump's estimate (the other formats' reading: test_logdecode)."""
+    import can
+
+    base = json.loads(duav("identify", str(recording), "--json").stdout)
+    for suffix in (".blf",):
+        other = tmp_path / f"run{suffix}"
+        with can.Logger(str(other)) as writer:
+            for msg in CanLog(recording):
+                writer.on_message_received(msg)
+        doc = json.loads(duav("identify", str(other), "--json").stdout)
+        for name in ("k", "q", "p", "rudder_lag_s"):
+            assert doc[name]["value"] == pytest.approx(base[name]["value"], rel=1e-6), (suffix, name)
+        assert doc["delay_samples"] == base["delay_samples"], suffix
+
+
 def test_the_controller_flies_the_configuration_written_from_the_recording(recording: Path, tmp_path: Path) -> None:
     """--write-config, --check-config accepts it, and duav hil --config runs the controller process with it: it
     tracks, and its commands are not the default configuration's (the model it flies is the estimate)."""

@@ -159,8 +159,9 @@ def test_an_absent_zero_or_malformed_watchdog_usec_means_no_watchdog(path_listen
     assert path_listener.nothing_pending()
 
 
-@pytest.mark.parametrize("owner", [str(os.getpid() + 1), "1", "not-a-pid", ""])
+@pytest.mark.parametrize("owner", ["our pid + 1", "1", "not-a-pid", ""])
 def test_a_watchdog_pid_other_than_ours_disables_the_watchdog(path_listener: Listener, owner: str) -> None:
+    owner = str(os.getpid() + 1) if owner == "our pid + 1" else owner  # named, not computed, in the id
     n = notifier_for(path_listener, WATCHDOG_USEC="1000000", WATCHDOG_PID=owner)
     assert n.watchdog_interval_s is None
     assert not n.watchdog_due(1e9)

@@ -3,9 +3,11 @@ computer requesting a 20 s chirp of 5 deg while tde-ismc-smooth tracks, ``candum
 the model fitted from that candump log meets the acceptance on the realistic plant.
 
 Run through ``python -m testbed.vcan_runner -- python -m pytest -m vcan tests/vcan/test_identify_vcan.py``. In the
-TCG guest Python is 17-27x slower than on the host, so the run is at 100 Hz (2200 lockstep steps: about a minute
-there; the chirp's 5 Hz is a tenth of the Nyquist frequency); the realistic plant's one-sample transport delay is then
-10 ms, and the fit's tolerances are the issue's.
+TCG guest Python is 17-27x slower than on the host, so the run is at 50 Hz (1100 lockstep steps: about half a minute
+there; the chirp's 5 Hz is a fifth of the Nyquist frequency); the realistic plant's one-sample transport delay is then
+20 ms, and the fit's tolerances are the issue's. The fit runs once, on candump's log: that duav hil's own .blf is the
+same run is checked frame by frame here, and that a .blf gives the same estimate, on the host
+(tests/bus/test_identify_hil.py).
 """
 
 from __future__ import annotations
@@ -15,12 +17,14 @@ from pathlib import Path
 
 import pytest
 
+from firmware_py.wire import dbc
+from firmware_py.wire.logread import CanLog
 from hil.plant import PLANTS
 from testbed import forkserver
 from tests.vcan.test_hil_vcan import ROOT, duav, hil_json, watching
 
 pytestmark = pytest.mark.vcan
-RATE_HZ = 100.0
+RATE_HZ = 50.0
 SYSID = "chirp:amplitude_deg=5,f_start_hz=0.05,f_end_hz=5,duration_s=20,start_s=1"
 TOLERANCE = {"k": 0.03, "q": 0.15, "p": 0.15, "rudder_lag_s": 0.05}
 ARTIFACTS = ROOT / "out" / "vcan-tests"
@@ -50,8 +54,9 @@ def test_identify_from_a_candump_log_of_a_lockstep_excitation_run_on_vcan0(vcan_
         assert abs(doc[name]["value"] / value - 1) <= TOLERANCE[name], (name, doc[name])
     assert doc["delay_samples"] == p.transport_delay_samples and doc["lockstep"] is True
     assert doc["dt_s"] == pytest.approx(1 / RATE_HZ)
-    # duav hil's own recording (.blf, python-can's writer) is the same run: the same estimate
-    again = identify_json(recorded)
-    for name in truth:
-        assert again[name]["value"] == pytest.approx(doc[name]["value"], rel=1e-6), name
-    assert again["delay_samples"] == doc["delay_samples"]
+    # duav hil's own recording (.blf, python-can's writer) is the same run: the same frames, in the same order
+    def frames(path: Path) -> list[tuple[int, bytes]]:
+        return [(m.arbitration_id, bytes(m.data)) for m in CanLog(path)
+                if m.arbitration_id in (dbc.frame_id("RUDDER_CMD"), dbc.frame_id("YAW_FEEDBACK"))]
+
+    assert frames(recorded) == frames(dump) and len(frames(dump)) >= 2 * 22 * RATE_HZ
