@@ -157,7 +157,9 @@ def lockstep_runs(vcan_channels: list[str], artifacts: Path) -> dict[Lockstep, L
     channels: queue.Queue[str] = queue.Queue()
     for ch in vcan_channels:
         channels.put(ch)
-    runs = [*PAPER_RUNS, *REALISTIC_RUNS.values(), PREVIEW_RUN]
+    # the longest first (the preview law plans in its process, the realistic runs are 1.5 s): the last run to start
+    # is then a short one, and neither link idles long at the end
+    runs = [PREVIEW_RUN, *REALISTIC_RUNS.values(), *PAPER_RUNS]
     with ThreadPoolExecutor(max_workers=len(vcan_channels)) as pool:
         futures = {run: pool.submit(_run_lockstep, run, channels, artifacts) for run in runs}
         return {run: f.result() for run, f in futures.items()}
@@ -190,9 +192,12 @@ def test_lockstep_equals_sim(run: Lockstep, lockstep_runs: dict[Lockstep, Lockst
     assert got["e2e_errors"] == {}
     assert "TRACKING" in got["controller_states"]
     # the person watching with candump saw the same run: cantools decodes it and duav metrics scores it the same
+    # (cantools' decoder is pure Python, 20 s for the whole log in the guest: it decodes the first 500 lines, more
+    # than a CTRL_STATUS cycle of the run; duav metrics reads the whole log)
     if res.candump is not None:
+        head = "".join(res.candump.read_text().splitlines(keepends=True)[:500])
         dec = forkserver.run([sys.executable, "-m", "cantools", "decode", str(ROOT / "dbc" / "duav.dbc")],
-                             stdin=res.candump.open(), capture_output=True, text=True, timeout=600)
+                             input=head, capture_output=True, text=True, timeout=600)
         assert dec.returncode == 0, dec.stderr[-2000:]
         assert "RUDDER_CMD(" in dec.stdout and "YAW_FEEDBACK(" in dec.stdout and "CTRL_STATUS(" in dec.stdout
         rep = score_log(res.candump).as_dict()

@@ -54,9 +54,10 @@ def test_identify_from_a_candump_log_of_a_lockstep_excitation_run_on_vcan0(vcan_
         assert abs(doc[name]["value"] / value - 1) <= TOLERANCE[name], (name, doc[name])
     assert doc["delay_samples"] == p.transport_delay_samples and doc["lockstep"] is True
     assert doc["dt_s"] == pytest.approx(1 / RATE_HZ)
-    # duav hil's own recording (.blf, python-can's writer) is the same run: the same frames, in the same order
+    # duav hil's own recording (.blf, python-can's writer) is the same run: the same frames in timestamp order (the
+    # order duav identify reads them in: two sockets on a two-vCPU guest may receive two senders' frames in turns)
     def frames(path: Path) -> list[tuple[int, bytes]]:
-        return [(m.arbitration_id, bytes(m.data)) for m in CanLog(path)
+        return [(m.arbitration_id, bytes(m.data)) for m in sorted(CanLog(path), key=lambda m: m.timestamp)
                 if m.arbitration_id in (dbc.frame_id("RUDDER_CMD"), dbc.frame_id("YAW_FEEDBACK"))]
 
     assert frames(recorded) == frames(dump) and len(frames(dump)) >= 2 * 22 * RATE_HZ
