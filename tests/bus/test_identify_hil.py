@@ -73,16 +73,14 @@ def test_the_same_run_as_a_blf_gives_the_same_estimate(recording: Path, tmp_path
     that ``duav hil --log run.blf`` keeps gives the candump's estimate (the other formats' reading: test_logdecode)."""
     import can
 
-    base = json.loads(duav("identify", str(recording), "--json").stdout)
-    for suffix in (".blf",):
-        other = tmp_path / f"run{suffix}"
-        with can.Logger(str(other)) as writer:
-            for msg in CanLog(recording):
-                writer.on_message_received(msg)
-        doc = json.loads(duav("identify", str(other), "--json").stdout)
-        for name in ("k", "q", "p", "rudder_lag_s"):
-            assert doc[name]["value"] == pytest.approx(base[name]["value"], rel=1e-6), (suffix, name)
-        assert doc["delay_samples"] == base["delay_samples"], suffix
+    blf = tmp_path / "run.blf"
+    with can.Logger(str(blf)) as writer:
+        for msg in CanLog(recording):
+            writer.on_message_received(msg)
+    base, doc = (json.loads(duav("identify", str(log), "--json").stdout) for log in (recording, blf))
+    for name in ("k", "q", "p", "rudder_lag_s"):
+        assert doc[name]["value"] == pytest.approx(base[name]["value"], rel=1e-6), name
+    assert doc["delay_samples"] == base["delay_samples"]
 
 
 def test_the_controller_flies_the_configuration_written_from_the_recording(recording: Path, tmp_path: Path) -> None:

@@ -192,12 +192,9 @@ def test_lockstep_equals_sim(run: Lockstep, lockstep_runs: dict[Lockstep, Lockst
     assert got["e2e_errors"] == {}
     assert "TRACKING" in got["controller_states"]
     # the person watching with candump saw the same run: cantools decodes it and duav metrics scores it the same
-    # (cantools' decoder is pure Python, 20 s for the whole log in the guest: it decodes the first 500 lines, more
-    # than a CTRL_STATUS cycle of the run; duav metrics reads the whole log)
     if res.candump is not None:
-        head = "".join(res.candump.read_text().splitlines(keepends=True)[:500])
         dec = forkserver.run([sys.executable, "-m", "cantools", "decode", str(ROOT / "dbc" / "duav.dbc")],
-                             input=head, capture_output=True, text=True, timeout=600)
+                             stdin=res.candump.open(), capture_output=True, text=True, timeout=600)
         assert dec.returncode == 0, dec.stderr[-2000:]
         assert "RUDDER_CMD(" in dec.stdout and "YAW_FEEDBACK(" in dec.stdout and "CTRL_STATUS(" in dec.stdout
         rep = score_log(res.candump).as_dict()

@@ -60,4 +60,5 @@ def test_identify_from_a_candump_log_of_a_lockstep_excitation_run_on_vcan0(vcan_
         return [(m.arbitration_id, bytes(m.data)) for m in sorted(CanLog(path), key=lambda m: m.timestamp)
                 if m.arbitration_id in (dbc.frame_id("RUDDER_CMD"), dbc.frame_id("YAW_FEEDBACK"))]
 
-    assert frames(recorded) == frames(dump) and len(frames(dump)) >= 2 * 22 * RATE_HZ
+    watched = frames(dump)
+    assert frames(recorded) == watched and len(watched) >= 2 * 22 * RATE_HZ
