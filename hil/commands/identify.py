@@ -66,7 +66,12 @@ def _do_identify(args: argparse.Namespace) -> int:
     from hil.identify import config_text, identify
 
     log = CanLog(Path(args.log))
-    est = identify(log, args.rate_hz, args.max_delay, name=str(args.log))
+    try:
+        est = identify(log, args.rate_hz, args.max_delay, name=str(args.log))
+    except ValueError:
+        if (empty := log.nothing_read()) is not None:
+            raise ValueError(empty) from None  # what is wrong is the file, not a message missing from it
+        raise
     if log.problems():
         est.notes.append(log.problems())
     if args.write_config:

@@ -79,6 +79,16 @@ def test_a_log_it_cannot_use_is_one_line_naming_what_is_missing_exit_2(logs: dic
     assert len(lines) == 1 and lines[0].startswith(f"duav identify: error: {logs[log]} {message}"), out.stderr
 
 
+def test_a_log_with_no_readable_frame_is_named_as_such_exit_2(tmp_path: Path) -> None:
+    """As duav metrics and duav decode say it: the file and its first unreadable line, not a message it lacks."""
+    bad = tmp_path / "bad.log"
+    bad.write_text("garbage\nmore garbage\n")
+    out = duav("identify", str(bad))
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr.startswith(f"duav identify: error: {bad}: no readable CAN frame (line 1: ")
+    assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+
+
 @pytest.mark.parametrize(("args", "message"), [
     ((), "give a LOG to identify (or --monte-carlo N)"),
     (("missing.log",), "log file missing.log does not exist"),
