@@ -308,12 +308,7 @@ class FloatVehicle:
                                a20 * x0 + a21 * x1 + a22 * x2 + b2 * u)
         self.yaw_deg = x0 + x0 + x0 + x0
         self.steps += 1
-        if self._ideal:  # the IMU reports C x_k+1, summed over the four channels
-            c00, c01, c02, c10, c11, c12 = self._c
-            y, r = c00 * x0 + c01 * x1 + c02 * x2, c10 * x0 + c11 * x1 + c12 * x2
-            self.measurement = m = (y + y + y + y, r + r + r + r)
-        else:
-            self.measurement = m = self._measure()
+        self.measurement = m = self._measure()
         return m
 
     def _measure(self) -> tuple[float, float]:
