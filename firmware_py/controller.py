@@ -361,7 +361,7 @@ class ControllerCore:
         if self.state is _TRACKING:  # (entered only with fresh valid feedback: ``feedback`` is set)
             fb: YawFeedback = self.feedback  # type: ignore[assignment]
             yaw_ref, yaw_rate_ref, yaw_acc_ref = self._reference(now_s)
-            t_ref = None if self.reference is Reference.SETPOINT else now_s - self.tracking_since_s
+            t_ref = None if self.reference is _SETPOINT else now_s - self.tracking_since_s
             raw = self.law.step(fb.yaw_deg, fb.yaw_rate_deg_s, yaw_ref, yaw_rate_ref, yaw_acc_ref, self.last_sent_deg,
                                 self.last_saturated, t_ref)
             if self.sysid is not None:  # the excitation, before the limits: they hold as on every command

@@ -484,8 +484,8 @@ class TdePreview(_Smooth):
                  plan_settings: Any = None) -> None:
         from firmware_py.control.plan import PlanModel, PlanSettings  # here: the other laws need no planner
 
+        self.smooth = TdeIsmcSmooth(model, design, dt_s)  # before the base's reset, which resets it too
         super().__init__(model, design, dt_s)
-        self.smooth = TdeIsmcSmooth(model, design, dt_s)
         self.plan_model = PlanModel(float(np.mean(model.k)), float(np.mean(model.q)), float(np.mean(model.p)),
                                     design.rudder_lag_s, dt_s)
         self.rudder_rate_limit_deg_s = min(rudder_rate_limit_deg_s, 1e9)  # "inf": no slew bound the solver sees
@@ -506,8 +506,7 @@ class TdePreview(_Smooth):
     def reset(self) -> None:
         super().reset()
         self.plan = None
-        if hasattr(self, "smooth"):
-            self.smooth.reset()
+        self.smooth.reset()
 
     def step(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
              yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False,
