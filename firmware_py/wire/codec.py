@@ -469,9 +469,10 @@ def to_can_message(frame_id: int, data: bytes, timestamp: float = 0.0) -> can.Me
 # --- stateful shells ---------------------------------------------------------------------------------------
 
 
-def _specs_of(generated: bool) -> dict[type, MessageSpec]:
-    """The specs by class, with their generated packing or (``generated=False``) cantools packing every message."""
-    return specs() if generated else {cls: replace(s, layout=None) for cls, s in specs().items()}
+def _packing(by_key: dict[typing.Any, MessageSpec], generated: bool) -> dict[typing.Any, MessageSpec]:
+    """``by_key`` (the specs by class or by id) with their generated packing, or (``generated=False``) with cantools
+    packing every message."""
+    return by_key if generated else {key: replace(s, layout=None) for key, s in by_key.items()}
 
 
 class Encoder:
@@ -480,7 +481,7 @@ class Encoder:
 
     def __init__(self, generated: bool = True) -> None:
         self._counters: dict[str, int] = {}
-        self._specs = _specs_of(generated)
+        self._specs = _packing(specs(), generated)
 
     def next_counter(self, message: Message | type | str) -> int:
         """Counter the next frame of ``message`` will carry."""
@@ -516,7 +517,7 @@ class Decoder:
         self.rejections: collections.Counter[RejectReason] = collections.Counter()
         self.lost_frames = 0
         self._last: dict[str, int] = {}
-        self._specs = specs_by_id() if generated else {i: replace(s, layout=None) for i, s in specs_by_id().items()}
+        self._specs = _packing(specs_by_id(), generated)
 
     def reset_counters(self) -> None:
         """Zero the rejection and lost-frame statistics (sequence state is kept)."""
