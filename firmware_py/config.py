@@ -35,6 +35,7 @@ from firmware_py.control.laws import (
 )
 from firmware_py.control.limits import RudderLimits
 from firmware_py.control.plan import PlanSettings
+from firmware_py.control.references import REFERENCES, ReferenceSpec
 from firmware_py.wire import dbc
 from firmware_py.wire.messages import LAW_NAMES
 
@@ -171,6 +172,14 @@ class ControllerSettings:
                                low=0.01, high=1.0)
     plan_entry_s: float = _key(PlanSettings().entry_s, "preview", "the plan from the state tracking starts in joins "
                                "the periodic orbit after at least this long", unit="s", low=0.5, high=60.0)
+    plan_references: str = _key("none", "preview", "generated references whose plans are made at start-up, before "
+                                "READY=1 (a CTRL_CMD selecting one then follows its plan at once): none, one of a-d, or "
+                                "all", choices=("none", *REFERENCES, "all"))
+    plan_latency_s: float = _key(1.0, "preview", "a plan requested while running (a CTRL_CMD selecting a generated "
+                                 "reference not made at start-up) is made off the control task and taken up this "
+                                 "long after the request (reference time), or at the first tick after it is ready if "
+                                 "later; until then the law tracks with the smooth law's loops", unit="s", low=0.001,
+                                 high=600.0)
 
     # system identification (SYSID_CMD): the cap of every excitation, and one the controller starts itself
     sysid_max_amplitude_deg: float = _key(SYSID_DEFAULTS["amplitude_deg"], "sysid", "largest excitation amplitude "
@@ -230,6 +239,12 @@ class ControllerSettings:
             return TdePreview(model, self.smooth_design(), dt, rudder_rate_limit_deg_s=self.rudder_rate_limit_deg_s,
                               plan_settings=self.plan_settings())
         raise ValueError(f"unknown law {law!r}: choose one of {', '.join(LAW_NAMES)}")
+
+    def planned_references(self) -> tuple[ReferenceSpec, ...]:
+        """The generated references whose plans are made before READY=1 (``plan_references``)."""
+        names = () if self.plan_references == "none" else tuple(REFERENCES) if self.plan_references == "all" else (
+            self.plan_references,)
+        return tuple(REFERENCES[n] for n in names)
 
     def plan_settings(self) -> PlanSettings:
         """How tde-preview makes its plans."""

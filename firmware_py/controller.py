@@ -25,6 +25,15 @@ parameters), so one channel's command is sent on all four. Setpoint loss (no ``Y
 ``setpoint_timeout_ms``) holds the last commanded yaw. A ``CTRL_CMD`` reference other than SETPOINT makes the
 controller generate the reference itself (time from entry into TRACKING).
 
+Plans (tde-preview): the core computes none. Selecting a generated reference (a CTRL_CMD, or entering TRACKING)
+asks the law what it needs planned (a ``PlanRequest``, pure data); plans made before READY=1 (the configured
+``plan_references``, handed in by ``on_plan(..., ready=True)``) are followed at once. Any other request goes to
+``plan_requests`` for the shell's planner, which makes it off the task and hands it back as an input event
+(``on_plan``); it takes effect at the first tick whose reference time is at least ``plan_latency_s`` after the
+request (0 if the request came before TRACKING), and not before it has arrived: a deterministic tick whenever the
+planner keeps to the latency (the lockstep shell waits for it then, ``plan_due``), else the first tick after it is
+ready. Until then the law tracks with the smooth law's loops; the switch is rate limited as every command.
+
 System identification (``SYSID_CMD``, contract 1.2): while TRACKING, a known excitation
 (``firmware_py.control.excitation``) is added to the law's raw command *before* the limits, so the deflection,
 slew and wire limits hold as on every command, and the law is handed the command actually sent (its TDE and
@@ -46,7 +55,7 @@ from dataclasses import dataclass, field
 
 from firmware_py.config import ControllerSettings
 from firmware_py.control.excitation import Excitation
-from firmware_py.control.laws import ControlLaw
+from firmware_py.control.laws import ControlLaw, PlanRequest
 from firmware_py.control.limits import limit_rudder
 from firmware_py.control.references import ReferenceSpec, YawReference, evaluate, get_reference
 from firmware_py.wire import dbc
@@ -166,6 +175,15 @@ class ControllerCore:
         self._sysid_own = settings.sysid_excitation()  # the configured one, started once after sysid_start_s
         self._sysid_latched = False  # an excitation ran since the last CTRL_STATUS
         self._sysid_pending = self._sysid_own is not None  # the tick looks at sysid only when something is due
+        # plans (tde-preview): the ones the law may follow at once, the ones handed in but not yet due, the request
+        # the law waits for and the reference time it is due at, and the requests for the shell's planner
+        self.plans: dict[PlanRequest, object] = {}
+        self._received: dict[PlanRequest, object] = {}
+        self.plan_wanted: PlanRequest | None = None
+        self.plan_due_s = 0.0
+        self.plan_requests: list[PlanRequest] = []  # since the shell last took them
+        self._asked: set[PlanRequest] = set()
+        self._plan_latency_s = settings.plan_latency_s
 
     # -- inputs ---------------------------------------------------------------------------------------------
     def on_frame(self, result: Accepted | Rejected, now_s: float) -> YawFeedback | None:
@@ -200,9 +218,47 @@ class ControllerCore:
             if msg.law != self.law_id:  # a fresh law; its first command is rate limited against the last sent
                 self.law_id = msg.law
                 self.law = self.settings.make_law(law_name(msg.law))
-            if fresh:  # a law that plans ahead plans now, before tracking starts (tde-preview: a QP, once)
-                self.law.preview(self._generated())
+            if fresh:  # a law that plans ahead asks for its plan now (made off the task, see the module docstring)
+                self._select(now_s)
         return None
+
+    def on_plan(self, request: PlanRequest, plans: object, *, ready: bool = False) -> None:
+        """Finished plans of ``request`` (from the shell's planner): ``ready`` when made before READY=1 (followed at
+        once when selected), else taken up at the tick the request is due (``plan_due_s``) or the first after."""
+        if ready:
+            self.plans[request] = plans
+        else:
+            self._received[request] = plans
+
+    def plan_due(self, now_s: float) -> PlanRequest | None:
+        """The request a tick at ``now_s`` would take up but that has not arrived (the lockstep shell waits for it)."""
+        w = self.plan_wanted
+        if w is None or w in self._received or self.state is not _TRACKING:
+            return None
+        return w if now_s - self.tracking_since_s >= self.plan_due_s - 0.5 * self.dt_s else None
+
+    def _select(self, now_s: float) -> None:
+        """The law follows the reference selected now: its plans if they are here, else the smooth law's loops
+        while the request is made (due ``plan_latency_s`` of reference time from now)."""
+        spec = self._generated()
+        request = self.law.plan_request(spec) if self.law.uses_preview else None
+        plans = self.plans.get(request) if request is not None else None
+        self.law.preview(spec, plans)
+        self.plan_wanted = request if request is not None and plans is None else None
+        if self.plan_wanted is not None:
+            since = now_s - self.tracking_since_s if self.state is _TRACKING else 0.0
+            self.plan_due_s = since + self._plan_latency_s
+            if request not in self._asked and request not in self._received:
+                self._asked.add(request)
+                self.plan_requests.append(request)
+
+    def _take_plan(self, t_ref: float) -> None:
+        """Tick boundary: the plan waited for, if it is due and here, replaces the smooth loops from this tick."""
+        w = self.plan_wanted
+        if t_ref >= self.plan_due_s - 0.5 * self.dt_s and w in self._received:
+            self.plans[w] = plans = self._received.pop(w)  # type: ignore[index]
+            self.law.preview(w.spec, plans)  # type: ignore[union-attr]
+            self.plan_wanted = None
 
     def _generated(self) -> ReferenceSpec | None:
         """The reference the controller generates (CTRL_CMD REFERENCE A-D), or None for SETPOINT."""
@@ -253,8 +309,8 @@ class ControllerCore:
             self.valid_streak = 0  # recovery counts frames received after the fault
         if state == CtrlState.TRACKING:
             self.law.reset()
-            self.law.preview(self._generated())  # made when the reference was selected: only picked here
             self.tracking_since_s = now_s
+            self._select(now_s)  # the reference's time starts here (a plan waited for is due from here)
         if state != self.state:
             self.transitions.append((self.state, state))
             self.transition_count += 1
@@ -362,6 +418,8 @@ class ControllerCore:
             fb: YawFeedback = self.feedback  # type: ignore[assignment]
             yaw_ref, yaw_rate_ref, yaw_acc_ref = self._reference(now_s)
             t_ref = None if self.reference is _SETPOINT else now_s - self.tracking_since_s
+            if self.plan_wanted is not None:
+                self._take_plan(t_ref)  # type: ignore[arg-type]
             raw = self.law.step(fb.yaw_deg, fb.yaw_rate_deg_s, yaw_ref, yaw_rate_ref, yaw_acc_ref, self.last_sent_deg,
                                 self.last_saturated, t_ref)
             if self.sysid is not None:  # the excitation, before the limits: they hold as on every command

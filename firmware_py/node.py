@@ -27,8 +27,10 @@ import can
 from hdrh.histogram import HdrHistogram
 
 from firmware_py.config import ControllerSettings
+from firmware_py.control.laws import PlanRequest, make_plans
 from firmware_py.controller import ControllerCore, TickReport
 from firmware_py.endpoint import BusEndpoint, Throttled, install_stop_handlers
+from firmware_py.planning import PlanService
 from firmware_py.realtime import quiet_collector
 from firmware_py.scheduler import DeadlineScheduler
 from firmware_py.sdnotify import Notifier
@@ -120,6 +122,7 @@ class ControllerNode:
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
         notifier: Notifier | None = None,
+        planner: PlanService | None = None,
     ) -> None:
         self.endpoint = BusEndpoint(bus, log, on_receive_error=lambda: self.core.on_bus_error(self.now_s))
         # systemd supervision (Type=notify, WatchdogSec=): a no-op outside systemd; on the wall clock
@@ -138,6 +141,42 @@ class ControllerNode:
         self._overrun_warning = Throttled(log)
         self._error_frame_warning = Throttled(log)
         self._take = self._receive_now  # what ``drain`` hands each frame to (bound once, not per tick)
+        # tde-preview's plans: made by the planner service off this thread; the configured ones before READY=1
+        self.planner = planner if planner is not None else PlanService()
+        self._plan_failed: set[PlanRequest] = set()
+        self.preplan()
+
+    # -- plans ------------------------------------------------------------------------------------------------
+    def preplan(self) -> None:
+        """The plans of the configured references (``plan_references``), made here, before the first tick and so
+        before READY=1: a CTRL_CMD selecting one follows its plan at once."""
+        law = self.settings.make_law("tde-preview")
+        for spec in self.settings.planned_references():
+            request = law.plan_request(spec)
+            t0 = time.perf_counter()
+            self.core.on_plan(request, make_plans(request), ready=True)  # type: ignore[arg-type]
+            log.info("plan of reference %s made before READY=1 (%.2f s)", spec.name, time.perf_counter() - t0)
+
+    def serve_plans(self, now_s: float) -> None:
+        """Before a tick: requests to the planner, finished plans to the core; in feedback timing (lockstep) wait
+        for a plan the tick at ``now_s`` takes up, so that simulated time takes it up at its due tick."""
+        core, planner = self.core, self.planner
+        if core.plan_requests:
+            for request in core.plan_requests:
+                planner.submit(request)
+            core.plan_requests.clear()
+        if self.settings.timing == "feedback" and (due := core.plan_due(now_s)) is not None and (
+                due not in self._plan_failed):
+            t0 = time.perf_counter()
+            planner.wait(due)
+            log.info("lockstep: waited %.3f s for the plan of reference %s at its due tick", time.perf_counter() - t0,
+                     due.spec.name)
+        if planner.in_flight:
+            for request, plans in planner.poll():
+                if plans is None:
+                    self._plan_failed.add(request)
+                else:
+                    core.on_plan(request, plans)
 
     # -- one tick ---------------------------------------------------------------------------------------------
     def receive(self, frame: can.Message, now_s: float):
@@ -161,6 +200,8 @@ class ControllerNode:
 
     def step(self, now_s: float) -> TickReport:
         t0 = time.perf_counter()
+        if self.core.plan_requests or self.planner.in_flight:
+            self.serve_plans(now_s)
         report = self.core.tick(now_s)
         self.send(report, now_s)
         self._tick_us.record(round((time.perf_counter() - t0) * 1e6))
@@ -279,6 +320,7 @@ class ControllerNode:
         s.transitions = self.core.transition_count
         s.states_seen = [st.name for st in self.core.states_seen]
         self.endpoint.close()
+        self.planner.close()
         log.info("summary: %s", s.text())
 
     def install_signal_handlers(self) -> None:

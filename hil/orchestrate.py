@@ -82,7 +82,8 @@ def controller_settings(run: HilRun) -> config.ControllerSettings:
     RUDDER_CMD range), the run's law, rate and timing over it.
 
     In lockstep (feedback timing) the default timeouts count simulated periods, so they stand; in real time the
-    feedback timeout is at least five periods (slow rates, the emulated VM).
+    feedback timeout is at least five periods (slow rates, the emulated VM). A reference the controller generates is
+    the flight's configured one: its plan is made before READY=1 (``plan_references``), as ``duav sim`` makes it.
     """
     servo = PLANTS[run.plant]
     return config.build(
@@ -90,6 +91,7 @@ def controller_settings(run: HilRun) -> config.ControllerSettings:
         feedback_timeout_ms=None if run.lockstep else realtime_feedback_timeout_ms(run.rate_hz),
         rudder_limit_deg=min(servo.rudder_limit_deg, dbc.signal_range("RUDDER_CMD", "RUDDER_1")[1]),
         rudder_rate_limit_deg_s=servo.rudder_rate_limit_deg_s,
+        plan_references=run.reference if run.reference_source == "generated" else None,
     )
 
 
@@ -100,7 +102,7 @@ def controller_argv(run: HilRun) -> list[str]:
             "--law", run.law, "--rate-hz", str(run.rate_hz), "--timing", s.timing, "--feedback-timeout-ms",
             str(s.feedback_timeout_ms), "--rudder-limit-deg", str(s.rudder_limit_deg), "--rudder-rate-limit-deg-s",
             "inf" if math.isinf(s.rudder_rate_limit_deg_s) else str(s.rudder_rate_limit_deg_s),
-            *(["--config", str(run.config)] if run.config is not None else [])]
+            "--plan-references", s.plan_references, *(["--config", str(run.config)] if run.config is not None else [])]
 
 
 def plant_argv(run: HilRun) -> list[str]:

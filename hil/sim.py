@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_py.config import ControllerSettings
-from firmware_py.control.laws import ControlLaw
+from firmware_py.control.laws import ControlLaw, make_plans
 from firmware_py.control.limits import RudderLimits, limit_rudder
 from firmware_py.control.quantise import quantise
 from firmware_py.control.references import REFERENCE_SOURCES, ReferenceSpec, evaluate, get_reference
@@ -190,7 +190,8 @@ def closed_loop(
         if generated and ctrl.uses_preview:
             if len(set(batch)) != 1:
                 raise ValueError(f"{law} plans one reference per batch of arrays; simulate() runs each alone")
-            ctrl.preview(batch[0])
+            # the simulated flight's reference is the configured one: planned before the run (before READY=1)
+            ctrl.preview(batch[0], make_plans(ctrl.plan_request(batch[0])))
         return ctrl
     kinds = (float, float, float, float, bool)  # the histories: measured yaw and rate, true yaw, command, saturated
     excite = None if excitation_deg is None else np.broadcast_to(

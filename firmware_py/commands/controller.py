@@ -50,6 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="rudder deflection limit [deg] (default: 35)")
     p.add_argument("--rudder-rate-limit-deg-s", type=config_key("rudder_rate_limit_deg_s"), metavar="DEG_S",
                    help="rudder slew-rate limit [deg/s], or inf (default: 400)")
+    p.add_argument("--plan-references", type=config_key("plan_references"), metavar="none|a|b|c|d|all",
+                   help="generated references whose tde-preview plans are made at start-up, before READY=1 (others: "
+                   "off the task when selected, taken up plan_latency_s later) (default: none)")
     p.add_argument("--autostart", action="store_true", help="arm and track at boot without waiting for CTRL_CMD")
     p.add_argument("--sysid", type=sysid_spec, metavar="SIGNAL[:FIELD=VALUE,...]",
                    help="an excitation the controller starts itself, once, after start_s of TRACKING (the [sysid] "
@@ -104,7 +107,7 @@ def _do_controller(args: argparse.Namespace) -> int:
         Path(file) if file else None,
         rate_hz=args.rate_hz, law=args.law, timing=args.task_timing, feedback_timeout_ms=args.feedback_timeout_ms,
         rudder_limit_deg=args.rudder_limit_deg, rudder_rate_limit_deg_s=args.rudder_rate_limit_deg_s,
-        **(args.sysid or {}),
+        plan_references=args.plan_references, **(args.sysid or {}),
     )
     if args.check_config:
         print(f"{args.check_config}: valid; the effective settings:")

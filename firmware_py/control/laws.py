@@ -126,7 +126,10 @@ class TdeIsmc:
 
     uses_preview = False  # the reference's future is of no use to this law (``t_s`` is ignored)
 
-    def preview(self, spec: Any) -> None:
+    def plan_request(self, spec: Any) -> None:
+        """Nothing to plan (``TdePreview.plan_request``)."""
+
+    def preview(self, spec: Any, plans: Any = None) -> None:
         """Nothing to plan: eq. (6) reacts to the reference of each sample."""
 
     def reset(self) -> None:
@@ -177,7 +180,10 @@ class Smc:
 
     uses_preview = False
 
-    def preview(self, spec: Any) -> None:
+    def plan_request(self, spec: Any) -> None:
+        """Nothing to plan (``TdePreview.plan_request``)."""
+
+    def preview(self, spec: Any, plans: Any = None) -> None:
         """Nothing to plan: eq. (10) reacts to the reference of each sample."""
 
     def reset(self) -> None:
@@ -320,7 +326,10 @@ class _Smooth:
 
     uses_preview = False
 
-    def preview(self, spec: Any) -> None:
+    def plan_request(self, spec: Any) -> None:
+        """Nothing to plan (``TdePreview.plan_request``)."""
+
+    def preview(self, spec: Any, plans: Any = None) -> None:
         """Nothing to plan: the smooth laws react to the reference of each sample."""
 
     def reset(self) -> None:
@@ -459,12 +468,13 @@ class SmcSmooth(_Smooth):
 class TdePreview(_Smooth):
     """tde-preview: the plan's command fed forward, tracked through the lag inversion; tde-ismc-smooth without one.
 
-    ``preview(spec)`` (the generated reference, or None for SETPOINT) selects the plan: made once per reference and
-    process when the reference is first selected (``reference_plans``: the orbit and the entry from rest; the
-    controller selects it as soon as a CTRL_CMD names it, so the QP runs before tracking starts, not in a tick).
-    Tracking that starts with the reference (its sample 0) follows the entry from rest; starting anywhere else
-    (the reference changed while tracking) it follows the orbit from that sample, the loops taking up the
-    difference. Per step with a plan, at reference sample n = t / L (psi_p, psi_p', delta_p, tau_p: the plan at n,
+    The law computes no plan itself: ``plan_request(spec)`` describes the plans a generated reference needs (a
+    ``PlanRequest``, pure data), ``make_plans`` (the QPs of ``firmware_py.control.plan``, a fraction of a second to
+    a second) turns it into them off the control task (``firmware_py.planning``), and ``preview(spec, plans)``
+    hands them in: the generated reference (None for SETPOINT) and its finished plans, or None while they are being
+    made, when the law is tde-ismc-smooth. Tracking that starts with the reference (its sample 0) follows the entry
+    from rest; starting anywhere else (the plan arrived while tracking) it follows the orbit from that sample, the
+    loops taking up the difference. Per step with a plan, at reference sample n = t / L (psi_p, psi_p', delta_p, tau_p: the plan at n,
     its states taken d samples back, where the feedback comes from):
       S1  rudder model       as tde-ismc-smooth
       S2  TDE on the model   Lambda = c psi''(t-L) - K delta_bar - c (Q psi' + P psi): eq. (5) less what the
@@ -495,11 +505,18 @@ class TdePreview(_Smooth):
         self.plans: Any = None  # (orbit, entry from rest) of the selected reference
         self.plan: Any = None  # what this tracking follows
 
-    def preview(self, spec: Any) -> None:
-        """The reference the controller generates from now on (a ``ReferenceSpec``), or None: no preview."""
+    def plan_request(self, spec: Any) -> PlanRequest | None:
+        """What must be planned to follow the generated reference ``spec`` (None: SETPOINT, nothing)."""
+        if spec is None:
+            return None
+        return PlanRequest(self.plan_model, spec, self.design.rudder_limit_deg, self.rudder_rate_limit_deg_s,
+                           self.plan_settings)
+
+    def preview(self, spec: Any, plans: Any = None) -> None:
+        """The reference the controller generates from now on (a ``ReferenceSpec``, or None: no preview) and its
+        finished plans (``make_plans`` of ``plan_request(spec)``), or None: the smooth law until they are handed in."""
         self.spec, self.plan = spec, None
-        self.plans = None if spec is None else reference_plans(self.plan_model, spec, self.design.rudder_limit_deg,
-                                                               self.rudder_rate_limit_deg_s, self.plan_settings)
+        self.plans = None if spec is None else plans
         self.smooth.reset()
         self.started = False
 
@@ -548,6 +565,26 @@ class TdePreview(_Smooth):
         o, limit = self.ops, self.design.rudder_limit_deg
         delta_d = o.minimum(o.maximum(delta_d, -limit), limit)  # S8
         return self.delta_hat + (tau_p - delta_p) + self.g * (delta_d - self.delta_hat)  # S9
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    """The plans tde-preview needs for one generated reference, as pure data (hashable, picklable: it crosses to a
+    worker process): its plan model, the reference, the servo's deflection [deg] and slew [deg/s] limits, and how
+    the plan is made (``PlanSettings``)."""
+
+    model: Any
+    spec: Any
+    rudder_limit_deg: float
+    rudder_rate_limit_deg_s: float
+    settings: Any
+
+
+def make_plans(request: PlanRequest) -> tuple[Any, Any]:
+    """(orbit, entry from rest) of ``request``: the QPs, a fraction of a second to a second each; never called on the
+    control task's thread (``firmware_py.planning`` runs it in a worker, or before READY=1)."""
+    return reference_plans(request.model, request.spec, request.rudder_limit_deg, request.rudder_rate_limit_deg_s,
+                           request.settings)
 
 
 @functools.lru_cache(maxsize=32)

@@ -444,8 +444,10 @@ class Recorder:
     def reset(self) -> None:
         self.law.reset()
 
-    def preview(self, spec: object) -> None:
-        self.law.preview(spec)
+    uses_preview = False
+
+    def preview(self, spec: object, plans: object = None) -> None:
+        self.law.preview(spec, plans)
 
     def step(self, *args: object) -> float:
         self.calls.append(args)

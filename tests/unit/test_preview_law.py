@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_py.control.laws import TdePreview
+from firmware_py.control.laws import TdePreview, make_plans
 from firmware_py.control.references import evaluate, get_reference
 from firmware_py.wire.messages import CtrlState, Law, ModeReq, Reference, RudderCmd
 from hil import bound
@@ -70,10 +70,12 @@ def test_the_plans_are_made_once_per_reference_and_a_batch_shares_them() -> None
     from firmware_py.control.laws import NominalModel, SmoothDesign, reference_plans
 
     law = TdePreview(NominalModel(), SmoothDesign(), 0.001, rudder_rate_limit_deg_s=400.0)
-    law.preview(get_reference("d"))
+    request = law.plan_request(get_reference("d"))
+    law.preview(get_reference("d"), make_plans(request))
     before = reference_plans.cache_info()
     again = TdePreview(NominalModel(), SmoothDesign(), 0.001, rudder_rate_limit_deg_s=400.0)
-    again.preview(get_reference("d"))
+    assert again.plan_request(get_reference("d")) == request  # pure data: equal requests are one plan
+    again.preview(get_reference("d"), make_plans(again.plan_request(get_reference("d"))))
     assert reference_plans.cache_info().hits == before.hits + 1 and again.plans is law.plans
     for k in range(3):  # five vehicles of a batch, at rest: the entry from rest serves them all
         law.step(np.zeros(5), np.zeros(5), 0.0, 0.0, 0.0, np.zeros(5), np.zeros(5, dtype=bool), k * 0.001)
@@ -82,10 +84,13 @@ def test_the_plans_are_made_once_per_reference_and_a_batch_shares_them() -> None
 
 # --- the controller core plans when it starts tracking a generated reference ---------------------------------------
 
-def test_the_core_plans_when_the_reference_is_selected_and_follows_it_from_the_entry() -> None:
+def test_a_configured_reference_is_planned_before_the_first_tick_and_followed_from_the_entry() -> None:
     h = Harness(law="tde-preview")
+    law = h.core.law
+    request = law.plan_request(get_reference("c"))
+    h.core.on_plan(request, make_plans(request), ready=True)  # what the node does before READY=1 (plan_references)
     h.cmd(ModeReq.ARM, Law.TDE_PREVIEW, Reference.C)
-    assert h.core.law.plans is not None  # the QP ran on the CTRL_CMD, before any tick tracks
+    assert h.core.law.plans is not None and h.core.plan_requests == []  # nothing to ask: it is here
     h.step()
     assert h.state is CtrlState.ARMED
     h.cmd(ModeReq.TRACK, Law.TDE_PREVIEW, Reference.C)
@@ -102,17 +107,33 @@ def test_the_core_plans_when_the_reference_is_selected_and_follows_it_from_the_e
     assert sent[-5:] == pytest.approx(plan_command, abs=0.006)
 
 
-def test_a_reference_change_while_tracking_plans_anew_and_setpoint_falls_back() -> None:
-    h = Harness(law="tde-preview")
+def test_a_reference_change_while_tracking_asks_for_a_plan_and_takes_it_up_at_its_due_tick() -> None:
+    """The core computes no plan: it asks (``plan_requests``), tracks with the smooth loops, and takes the plan up at
+    the first tick ``plan_latency_s`` after the request once it has been handed in, not before."""
+    h = Harness(law="tde-preview", plan_latency_s=0.005)
     h.cmd(ModeReq.TRACK, Law.TDE_PREVIEW, Reference.C)
     h.step()
+    [first] = h.core.plan_requests
+    assert first.spec == get_reference("c")
+    h.core.plan_requests.clear()
+    h.core.on_plan(first, make_plans(first))
     for _ in range(10):
         h.step()
-    h.cmd(ModeReq.TRACK, Law.TDE_PREVIEW, Reference.D)
-    h.step()
     law = h.core.law
-    assert law.spec == get_reference("d") and law.plan.start == 11  # the orbit from the reference time it changed at
-    assert len(law.plan.entry_command) == 0
+    assert law.plans is not None and law.plan.start == 5  # taken up 5 ms of reference time after the request
+    h.cmd(ModeReq.TRACK, Law.TDE_PREVIEW, Reference.D)
+    [request] = h.core.plan_requests
+    assert request.spec == get_reference("d") and law.plans is None  # the smooth loops meanwhile
+    assert h.core.plan_due(h.now) is None  # not due yet: a lockstep shell would not wait
+    for _ in range(8):  # not handed in: the due tick (reference sample 16, 5 ms on) passes, the smooth loops go on
+        h.step()
+        assert law.plans is None
+    assert h.core.plan_due(h.now) is request  # due and missing: what the lockstep shell waits for
+    h.core.on_plan(request, make_plans(request))
+    assert h.core.plan_due(h.now) is None
+    h.step()
+    assert law.spec == get_reference("d") and law.plan.start == 19  # the first tick after it arrived
+    assert len(law.plan.entry_command) == 0  # the orbit from the reference time it is taken up at
     h.cmd(ModeReq.TRACK, Law.TDE_PREVIEW, Reference.SETPOINT)
     h.setpoint(5.0)
     h.step()
