@@ -172,9 +172,9 @@ class ControllerSettings:
                                low=0.01, high=1.0)
     plan_entry_s: float = _key(PlanSettings().entry_s, "preview", "the plan from the state tracking starts in joins "
                                "the periodic orbit after at least this long", unit="s", low=0.5, high=60.0)
-    plan_references: str = _key("none", "preview", "generated references whose plans are made at start-up, before "
-                                "READY=1 (a CTRL_CMD selecting one then follows its plan at once): none, one of a-d, or "
-                                "all", choices=("none", *REFERENCES, "all"))
+    plan_references: str = _key("none", "preview", "generated references whose plans are made at start-up, "
+                                "before READY=1 (a CTRL_CMD selecting one then follows its plan at once): none, one of "
+                                "a-d, or all", choices=("none", *REFERENCES, "all"))
     plan_latency_s: float = _key(1.0, "preview", "a plan requested while running (a CTRL_CMD selecting a generated "
                                  "reference not made at start-up) is made off the control task and taken up this "
                                  "long after the request (reference time), or at the first tick after it is ready if "

@@ -474,8 +474,8 @@ class TdePreview(_Smooth):
     hands them in: the generated reference (None for SETPOINT) and its finished plans, or None while they are being
     made, when the law is tde-ismc-smooth. Tracking that starts with the reference (its sample 0) follows the entry
     from rest; starting anywhere else (the plan arrived while tracking) it follows the orbit from that sample, the
-    loops taking up the difference. Per step with a plan, at reference sample n = t / L (psi_p, psi_p', delta_p, tau_p: the plan at n,
-    its states taken d samples back, where the feedback comes from):
+    loops taking up the difference. Per step with a plan, at reference sample n = t / L (psi_p, psi_p', delta_p,
+    tau_p: the plan at n, its states taken d samples back, where the feedback comes from):
       S1  rudder model       as tde-ismc-smooth
       S2  TDE on the model   Lambda = c psi''(t-L) - K delta_bar - c (Q psi' + P psi): eq. (5) less what the
                              nominal model already explains (the plan uses Q and P); Lambda_hat = LP2_{T_lambda}
