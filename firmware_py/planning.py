@@ -11,7 +11,9 @@ polling one for results:
 - the executor runs ``make_plans`` (the QPs, 0.1-1 s each). By default it is one worker *process*: DAQP's solve
   and numpy's loops hold the GIL, so a worker thread would stall the task for as long as a QP (CPython hands the
   GIL back only every ``sys.getswitchinterval()``, 5 ms, and not inside a C call). The process is started at the
-  first request, from the helper thread.
+  first request, from the helper thread, whose priority it inherits: nice 19, so that it takes only the CPU time
+  the task leaves (a spawned process imports the main module, numpy and DAQP: seconds of CPU), with one BLAS
+  thread.
 
 ``wait`` blocks until a given request is done: the lockstep shell (feedback timing) calls it at the tick the plan
 is due, so that a run on simulated time takes it up at that same tick whatever the machine's speed (the plant, the
@@ -23,28 +25,51 @@ from __future__ import annotations
 import concurrent.futures
 import logging
 import multiprocessing
+import os
 import queue
 import threading
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-from firmware_py.control.laws import PlanRequest, make_plans
+if TYPE_CHECKING:
+    from firmware_py.control.laws import PlanRequest
 
 log = logging.getLogger("duav.controller")
 Plans = object  # (orbit, entry from rest): what ``make_plans`` returns
 _STOP = object()
+WORKER_NICE = 19  # the worker yields the CPU to the task (a companion board has few cores)
+
+
+def _lower_this_thread() -> None:
+    """The calling thread at nice ``WORKER_NICE`` (Linux: nice is per thread, and a process started from a thread
+    inherits that thread's), so that the worker process is niced from its first instruction, its imports included."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WORKER_NICE)
+    except (OSError, AttributeError):  # not Linux, or not allowed: the worker still runs, at the task's priority
+        log.warning("cannot lower the planner's priority; its worker competes with the task for the CPU")
+
+
+def _worker_start() -> None:
+    """In the worker, before numpy is imported (this module imports none): one BLAS thread (OpenBLAS would start
+    one per core, each competing with the control task)."""
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[name] = "1"
 
 
 def worker_process() -> concurrent.futures.Executor:
-    """One worker process (spawned, not forked: the task's process has threads and open buses)."""
-    return concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    """One worker process (spawned, not forked: the task's process has threads and open buses), started niced."""
+    return concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                                  initializer=_worker_start)
 
 
 class PlanService:
     """Makes ``PlanRequest``s into plans with ``plan`` on ``executor()`` (default: a worker process), off the caller's
     thread. Thread-safe queues only: ``submit`` and ``poll`` never block."""
 
-    def __init__(self, plan: Callable[[PlanRequest], Plans] = make_plans,
+    def __init__(self, plan: Callable[[PlanRequest], Plans] | None = None,
                  executor: Callable[[], concurrent.futures.Executor] = worker_process) -> None:
+        if plan is None:
+            from firmware_py.control.laws import make_plans as plan  # here: the worker imports this module bare
         self.plan, self._make_executor = plan, executor
         self._executor: concurrent.futures.Executor | None = None
         self._requests: queue.SimpleQueue[object] = queue.SimpleQueue()
@@ -82,8 +107,8 @@ class PlanService:
         return True
 
     def _serve(self) -> None:
+        _lower_this_thread()  # before the executor starts its worker, which inherits the priority
         while (request := self._requests.get()) is not _STOP:
-            assert isinstance(request, PlanRequest)
             try:
                 if self._executor is None:
                     self._executor = self._make_executor()

@@ -215,12 +215,91 @@ def sysid_cost(ticks: int = 20000, signal: str = "chirp",
 def law_cost(ticks: int = 20000, laws: tuple[str, str] = ("tde-ismc-smooth", "tde-preview"),
              progress: Callable[[float], None] | None = None) -> dict[str, object]:
     """Two laws' ticks against each other, the controller generating reference (c) (CTRL_CMD REFERENCE C: the
-    preview law follows its plan, made on the CTRL_CMD, within the warm-up): p50 and p99 of each, their ratios."""
-    cost_us, nodes, _ = _alternating(tuple({"law": law} for law in laws), Reference.C, ticks,  # type: ignore[arg-type]
-                                     "laws", progress)
+    preview law follows its plan, made before the first tick, ``plan_references``): p50 and p99 of each, their
+    ratios."""
+    cost_us, nodes, _ = _alternating(tuple({"law": law, "plan_references": "c"} for law in laws),  # type: ignore
+                                     Reference.C, ticks, "laws", progress)
     a, b = _p(cost_us[0][WARM_UP:]), _p(cost_us[1][WARM_UP:])
     return {"laws": list(laws), "reference": "C", "ticks": ticks, "states": [n.core.state.name for n in nodes],
             "tick_us": {laws[0]: a, laws[1]: b}, "ratio_p50": b["p50"] / a["p50"], "ratio_p99": b["p99"] / a["p99"]}
+
+
+SWITCHES = (Reference.A, Reference.D, Reference.B)  # from (c), planned at start-up
+
+
+def switch_stall(switches: tuple[Reference, ...] = SWITCHES, latency_s: float = 1.0, hold_s: float = 0.2,
+                 progress: Callable[[float], None] | None = None) -> dict[str, object]:
+    """tde-preview TRACKING a generated (c) (planned before READY=1), then a CTRL_CMD switching the generated
+    reference to each of ``switches`` in turn, each plan made by the planner service (a worker process) off the
+    task: the task's ticks on 1 ms deadlines (``time.sleep`` to each), wall time of ``drain`` + ``step``
+    (``time.perf_counter``, what a deadline sees, preemption included) from the first switch until ``hold_s`` after
+    the last plan is taken up. Per switch: the ticks until the plan was taken up, and the longest tick meanwhile;
+    ``qp_s``: what each plan takes to make here, timed afterwards in this process (what the tick stalled for while
+    the QP ran inside ``on_frame``); ``without_switch``: the same loop tracking (c) with no switch, as long as three
+    latencies, just before (what the machine's load alone does to the longest tick)."""
+    from firmware_py.control.laws import make_plans, reference_plans
+    from firmware_py.control.references import get_reference
+
+    settings = config.build(law="tde-preview", plan_references="c", plan_latency_s=latency_s,
+                            rudder_limit_deg=40.95, rudder_rate_limit_deg_s=1e4)
+    node = ControllerNode(can.Bus(interface="virtual", channel="bench-switch"), settings)
+    plant = can.Bus(interface="virtual", channel="bench-switch")
+    enc = Encoder()
+    period = settings.period_s
+    law = node.core.law
+    next_s = time.perf_counter()
+    t = 0.0
+
+    def tick() -> float:
+        nonlocal next_s, t
+        next_s += period
+        wait = next_s - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        plant.send(enc.encode_can(YawFeedback(0.0, 0.0, VALID)))
+        t += period
+        c0 = time.perf_counter()
+        node.drain(t)
+        node.step(t)
+        took = time.perf_counter() - c0
+        while plant.recv(timeout=0.0) is not None:
+            pass
+        return took * 1e6
+
+    plant.send(enc.encode_can(CtrlCmd(ModeReq.TRACK, Law.TDE_PREVIEW, Reference.C)))
+    for _ in range(200):  # tracking (c) on its plan
+        tick()
+    quiet_us = [tick() for _ in range(round(3 * (latency_s + hold_s) / period))]  # no switch: the machine's own
+    rows, all_us = [], []
+    for i, reference in enumerate(switches):
+        plant.send(enc.encode_can(CtrlCmd(ModeReq.TRACK, Law.TDE_PREVIEW, reference)))
+        spec = get_reference(reference.name.lower())
+        ticks_us = [tick()]
+        while law.plans is None or law.spec != spec:  # type: ignore[union-attr]
+            ticks_us.append(tick())
+            if len(ticks_us) > 600_000:
+                raise RuntimeError(f"the plan of reference {spec.name} was not taken up within 600 s")
+        taken = len(ticks_us)
+        ticks_us += [tick() for _ in range(round(hold_s / period))]
+        all_us += ticks_us
+        rows.append({"reference": spec.name, "ticks_to_plan": taken, "longest_tick_us": max(ticks_us),
+                     "state": node.core.state.name})
+        if progress is not None:
+            progress((i + 1) / len(switches))
+    node.shutdown()
+    plant.shutdown()
+    qp_s = {}
+    for reference in switches:  # the same plans again, inline, for comparison
+        reference_plans.cache_clear()
+        request = settings.make_law("tde-preview").plan_request(get_reference(reference.name.lower()))
+        c0 = time.perf_counter()
+        make_plans(request)  # type: ignore[arg-type]
+        qp_s[reference.name.lower()] = time.perf_counter() - c0
+    a = np.asarray(all_us)
+    return {"switches": rows, "latency_s": latency_s, "ticks": len(all_us), "longest_tick_us": float(a.max()),
+            "tick_us": {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}, "qp_s": qp_s,
+            "without_switch": {"ticks": len(quiet_us), "longest_tick_us": float(np.max(quiet_us)),
+                               "p50": float(np.percentile(quiet_us, 50)), "p99": float(np.percentile(quiet_us, 99))}}
 
 
 def realtime(seconds: float, settings: config.ControllerSettings | None = None) -> dict[str, object]:
@@ -240,6 +319,7 @@ def run(ticks: int, realtime_s: float, rate_hz: float = 1000.0, progress: Callab
     out = tick_cost(ticks, progress=progress)
     out["sysid"] = sysid_cost(ticks)
     out["laws"] = law_cost(ticks)
+    out["switch"] = switch_stall()
     out["realtime"] = realtime(realtime_s, replace(settings, rate_hz=rate_hz)) if realtime_s > 0 else None
     return out
 
