@@ -501,6 +501,8 @@ class TdePreview(_Smooth):
         self.rudder_rate_limit_deg_s = min(rudder_rate_limit_deg_s, 1e9)  # "inf": no slew bound the solver sees
         self.plan_settings = plan_settings if plan_settings is not None else PlanSettings()
         self.omega_fb = self.lam / 2.0  # the tracking loop an octave below the reaching loop
+        self.a_sine = _gain(SINE_WINDOW_S, dt_s)
+        self.w2_min = (2.0 * math.pi / SINE_PERIOD_MAX_S) ** 2
         self.spec: Any = None
         self.plans: Any = None  # (orbit, entry from rest) of the selected reference
         self.plan: Any = None  # what this tracking follows
@@ -524,16 +526,20 @@ class TdePreview(_Smooth):
         super().reset()
         self.plan = None
         self.smooth.reset()
+        # the sine recogniser (SETPOINT): exponential-window means of psi_d psi_d'', psi_d², psi_d''²
+        self.s_pa: Value = 0.0
+        self.s_pp: Value = 0.0
+        self.s_aa: Value = 0.0
+        self.locked: Value = False
 
     def step(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
              yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False,
              t_s: Value = None) -> Value:
         """The raw command tau [deg]; ``t_s`` is the reference's time [s] when the controller generates it."""
         if self.plans is None or t_s is None:
-            return self.smooth.step(yaw_deg, yaw_rate_deg_s, yaw_ref_deg, yaw_rate_ref_deg_s, yaw_acc_ref_deg_s2,
-                                    tau_prev_deg, saturated_prev)
-        m, dt = self.model, self.dt_s
-        K, Cc, c = m.k, self.c_psi_c, m.c
+            return self._streamed(yaw_deg, yaw_rate_deg_s, yaw_ref_deg, yaw_rate_ref_deg_s, yaw_acc_ref_deg_s2,
+                                  tau_prev_deg, saturated_prev)
+        dt = self.dt_s
         n = round(t_s / dt)
         d = self.design.feedback_delay_samples
         if self.plan is None:
@@ -543,6 +549,15 @@ class TdePreview(_Smooth):
             self.plan = from_rest if n == 0 else MotionPlan(n, np.empty(0), np.empty((0, 3)), orbit)
         tau_p, _, _, delta_p = self.plan.sample(n)
         _, psi_p, rate_p, _ = self.plan.sample(max(n - d, self.plan.start))  # the feedback is d samples old
+        return self._track(yaw_deg, yaw_rate_deg_s, tau_p, delta_p, psi_p, rate_p, tau_prev_deg)
+
+    def _track(self, yaw_deg: Value, yaw_rate_deg_s: Value, tau_p: Value, delta_p: Value, psi_p: Value,
+               rate_p: Value, tau_prev_deg: Value) -> Value:
+        """S1-S9 around a plan: its command tau_p and deflection delta_p now, its yaw psi_p and rate psi_p' where the
+        feedback comes from (d samples back)."""
+        m, dt = self.model, self.dt_s
+        K, Cc, c = m.k, self.c_psi_c, m.c
+        d = self.design.feedback_delay_samples
         e, de = yaw_deg - psi_p, yaw_rate_deg_s - rate_p
         if not self.started:
             self._start(yaw_deg, yaw_rate_deg_s, e, de, 0.0, tau_prev_deg)
@@ -565,6 +580,54 @@ class TdePreview(_Smooth):
         o, limit = self.ops, self.design.rudder_limit_deg
         delta_d = o.minimum(o.maximum(delta_d, -limit), limit)  # S8
         return self.delta_hat + (tau_p - delta_p) + self.g * (delta_d - self.delta_hat)  # S9
+
+    # -- SETPOINT: the reference a sample at a time ----------------------------------------------------------------
+    def _streamed(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
+                  yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value) -> Value:
+        """F1-F4 (see the class docstring): a sine recognised in (psi_d, psi_d', psi_d'') is tracked in phase at the
+        share the servo can deliver; anything else, the smooth law. Both run every sample (their state stays warm,
+        the switch is bumpless as far as the loops go; the limits rate-limit the command as always)."""
+        smooth = self.smooth.step(yaw_deg, yaw_rate_deg_s, yaw_ref_deg, yaw_rate_ref_deg_s, yaw_acc_ref_deg_s2,
+                                  tau_prev_deg, saturated_prev)
+        o, m, dt = self.ops if self.started else _ops(yaw_deg), self.model, self.dt_s
+        psi, rate, acc = yaw_ref_deg, yaw_rate_ref_deg_s, yaw_acc_ref_deg_s2
+        a = self.a_sine  # F1: exponential-window means over T_sine
+        self.s_pa = self.s_pa + a * (psi * acc - self.s_pa)
+        self.s_pp = self.s_pp + a * (psi * psi - self.s_pp)
+        self.s_aa = self.s_aa + a * (acc * acc - self.s_aa)
+        s_pp, s_aa = o.maximum(self.s_pp, SINE_FLOOR_DEG2), o.maximum(self.s_aa, SINE_FLOOR_DEG2)
+        w2 = -self.s_pa / s_pp  # F1: psi_d'' = -w² psi_d, least squares over the window
+        residual = 1.0 - self.s_pa * self.s_pa / (s_pp * s_aa)  # 1 - corr(psi_d, psi_d'')²: 0 for a sine
+        self.locked = (self.s_pp > SINE_FLOOR_DEG2) & (self.s_aa > SINE_FLOOR_DEG2) & (w2 > self.w2_min) & (
+            residual < SINE_RESIDUAL)
+        w2 = o.maximum(w2, self.w2_min)
+        w = o.sqrt(w2)
+        # F2: what one deg of yaw at w takes of deflection (H_delta) and of command (H_tau), eq. (1) with the lag
+        K, Q, P, T = m.k, m.q, m.p, self.design.rudder_lag_s
+        hd_re, hd_im = (-w2 - P) / (4.0 * K), (-Q * w) / (4.0 * K)  # delta = H_delta psi
+        ht_re, ht_im = hd_re - hd_im * w * T, hd_im + hd_re * w * T  # tau = (1 + j w T_delta) delta
+        amplitude = o.sqrt(psi * psi + rate * rate / w2)  # A² = psi_d² + psi_d'²/w²
+        need = o.maximum(amplitude * o.sqrt(ht_re * ht_re + ht_im * ht_im), 1e-9)  # the command amplitude at A
+        share = o.minimum(o.minimum(self.plan_settings.margin * self.design.rudder_limit_deg / need,
+                                    self.plan_settings.margin * self.rudder_rate_limit_deg_s / (need * w)), 1.0)  # F3
+        psi_g, rate_g = share * psi, share * rate  # the feasible part, in phase
+        quad = rate_g / w  # the quadrature component A s cos(theta)
+        tau_p, delta_p = ht_re * psi_g + ht_im * quad, hd_re * psi_g + hd_im * quad  # F4: the sine's inverse
+        lag = self.design.feedback_delay_samples * dt  # the yaw and rate where the feedback comes from
+        psi_back = psi_g - lag * rate_g - 0.5 * lag * lag * w2 * psi_g
+        rate_back = rate_g + lag * w2 * psi_g - 0.5 * lag * lag * w2 * rate_g
+        tracked = self._track(yaw_deg, yaw_rate_deg_s, tau_p, delta_p, psi_back, rate_back, tau_prev_deg)
+        return o.where(self.locked, tracked, smooth)
+
+
+def _ops(x: Value) -> Any:
+    return _ArrayOps if isinstance(0.0 * x, np.ndarray) else _FloatOps
+
+
+SINE_FLOOR_DEG2 = 1e-6  # F1: below this mean square [deg², (deg/s²)²] the window holds no sine to speak of
+SINE_RESIDUAL = 0.02  # F1: 1 - corr² below this: a sine (a trapezium's psi_d'' = 0 never is)
+SINE_PERIOD_MAX_S = 60.0  # F1: slower motion is left to the smooth law
+SINE_WINDOW_S = 0.3  # F1: T_sine of the recogniser's means
 
 
 @dataclass(frozen=True)
