@@ -28,15 +28,30 @@ def paper() -> dict[str, object]:
     return {r.reference: r for r in simulate("tde-ismc", list("abcd"), REALISTIC)}
 
 
-def test_without_preview_it_is_tde_ismc_smooth_to_the_bit() -> None:
-    """SETPOINT (the reference a sample at a time): nothing to plan on, and the law is the smooth one exactly, so it
-    tracks no worse than tde-ismc-smooth on any reference (issue 21: SETPOINT RMSE <= tde-ismc-smooth's)."""
-    for source in ("setpoint", "generated"):
-        law = "tde-preview" if source == "setpoint" else "tde-ismc-smooth"  # the smooth law ignores the preview
-        got = simulate(law, list("abcd"), REALISTIC, reference_source=source)
-        want = simulate("tde-ismc-smooth", list("abcd"), REALISTIC)
-        for g, w in zip(got, want, strict=True):
-            np.testing.assert_array_equal(g.rudder_deg, w.rudder_deg)
+def test_on_setpoints_it_is_tde_ismc_smooth_to_the_bit_unless_it_recognises_a_sine() -> None:
+    """SETPOINT (the reference a sample at a time): on the trapezia (psi_d'' = 0: no sine) the law is the smooth one
+    exactly; with a generated reference the smooth law ignores the preview."""
+    want = {r.reference: r for r in simulate("tde-ismc-smooth", list("abcd"), REALISTIC)}
+    for g in simulate("tde-preview", list("abcd"), REALISTIC, reference_source="setpoint")[:2]:  # (the same batch:
+        np.testing.assert_array_equal(g.rudder_deg, want[g.reference].rudder_deg)  # the same IMU noise)
+    for g in simulate("tde-ismc-smooth", list("abcd"), REALISTIC, reference_source="generated"):
+        np.testing.assert_array_equal(g.rudder_deg, want[g.reference].rudder_deg)
+
+
+@pytest.mark.parametrize("ref", list("cd"))
+def test_on_setpoints_a_sine_is_tracked_in_phase_at_its_feasible_share(ref: str) -> None:
+    """Issue 26 (the flight case): a sine streamed as YAW_SETPOINT is recognised from its angle, rate and acceleration
+    and its feasible share tracked in phase: below tde-ismc-smooth and below not moving (on (d) every reactive law is
+    above it), within 1.6x the bound at the law's own TV, saturated at most 10 % of the time (5 % on (c))."""
+    [run] = simulate("tde-preview", [ref], REALISTIC, reference_source="setpoint")
+    [smooth] = simulate("tde-ismc-smooth", [ref], REALISTIC)
+    m = run.metrics()
+    spec = get_reference(ref)
+    still = float(np.sqrt(np.mean(evaluate(spec, run.t_s)[0] ** 2)))
+    at_tv = bound.solve(spec, REALISTIC, tv_budget_deg=m.control_tv)
+    assert m.rmse < smooth.metrics().rmse and m.rmse < still
+    assert m.rmse <= 1.6 * at_tv.metrics.rmse, (m.rmse, at_tv.metrics.rmse)
+    assert m.saturated_share <= (0.05 if ref == "c" else 0.10)
 
 
 @pytest.mark.parametrize("ref", list("abcd"))
