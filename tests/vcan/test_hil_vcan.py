@@ -119,6 +119,8 @@ PAPER_RUNS = [Lockstep("c", "tde-ismc", watched=True), Lockstep("c", "smc"), Loc
 REALISTIC_RUNS = {law: Lockstep("c", law, plant="realistic", duration_s=1.5) for law in ("tde-ismc", "tde-ismc-smooth")}
 # the preview law plans on a reference the controller generates (CTRL_CMD REFERENCE C), once per process
 PREVIEW_RUN = Lockstep("c", "tde-preview", plant="realistic", duration_s=1.5, reference_source="generated")
+# the flight case (issue 26): tde-preview on streamed setpoints recognises the sine of (d) and tracks its feasible share
+FLIGHT_RUN = Lockstep("d", "tde-preview", plant="realistic", duration_s=1.5)
 
 
 @dataclass
@@ -159,7 +161,7 @@ def lockstep_runs(vcan_channels: list[str], artifacts: Path) -> dict[Lockstep, L
         channels.put(ch)
     # the longest first (the preview law plans in its process, the realistic runs are 1.5 s): the last run to start
     # is then a short one, and neither link idles long at the end
-    runs = [PREVIEW_RUN, *REALISTIC_RUNS.values(), *PAPER_RUNS]
+    runs = [PREVIEW_RUN, FLIGHT_RUN, *REALISTIC_RUNS.values(), *PAPER_RUNS]
     with ThreadPoolExecutor(max_workers=len(vcan_channels)) as pool:
         futures = {run: pool.submit(_run_lockstep, run, channels, artifacts) for run in runs}
         return {run: f.result() for run, f in futures.items()}
@@ -172,6 +174,20 @@ def test_lockstep_of_the_preview_law_on_a_generated_reference_equals_sim(
     res = lockstep_runs[PREVIEW_RUN]
     got, want = res.got, res.want
     print(f"\npreview c/tde-preview on {res.channel}: HIL rmse {got['rmse']:.9f} tv {got['control_tv']:.3f}; "
+          f"sim --wire rmse {want['rmse']:.9f} tv {want['control_tv']:.3f}")
+    assert got["samples"] == want["samples"]
+    for key in ("rmse", "itae", "control_tv"):
+        assert got[key] == pytest.approx(want[key], rel=1e-6), key
+    assert got["e2e_errors"] == {} and "TRACKING" in got["controller_states"]
+
+
+def test_lockstep_of_the_preview_law_on_streamed_setpoints_equals_sim(
+        lockstep_runs: dict[Lockstep, LockstepResult]) -> None:
+    """tde-preview on vcan0 with the reference streamed as YAW_SETPOINT (the flight case: it recognises the sine of
+    (d) from the angle, rate and acceleration on the wire) equals duav sim --wire, as the other laws do."""
+    res = lockstep_runs[FLIGHT_RUN]
+    got, want = res.got, res.want
+    print(f"\nflight d/tde-preview on {res.channel}: HIL rmse {got['rmse']:.9f} tv {got['control_tv']:.3f}; "
           f"sim --wire rmse {want['rmse']:.9f} tv {want['control_tv']:.3f}")
     assert got["samples"] == want["samples"]
     for key in ("rmse", "itae", "control_tv"):
