@@ -178,9 +178,9 @@ def _alternating(extras: tuple[dict[str, object], dict[str, object]], reference:
     t = time.monotonic()
     every = max(1, ticks // 20)
     for k in range(ticks):
-        yaw = 10.0 * np.sin(k * 1e-3)
+        yaw = 10.0 * np.sin(k * 1e-3)  # a sine of 1 rad/s, its rate and acceleration as the flight computer sends
         for bus, e in zip(plants, encoders, strict=True):
-            bus.send(e.encode_can(YawSetpoint(round(yaw, 3), 0.0, 0.0)))
+            bus.send(e.encode_can(YawSetpoint(round(yaw, 3), round(10.0 * np.cos(k * 1e-3), 3), round(-yaw, 3))))
             bus.send(e.encode_can(YawFeedback(round(0.9 * yaw, 4), 0.0, VALID)))
         t += nodes[0].settings.period_s
         for i in ((0, 1) if k % 2 == 0 else (1, 0)):
@@ -213,14 +213,16 @@ def sysid_cost(ticks: int = 20000, signal: str = "chirp",
 
 
 def law_cost(ticks: int = 20000, laws: tuple[str, str] = ("tde-ismc-smooth", "tde-preview"),
-             progress: Callable[[float], None] | None = None) -> dict[str, object]:
+             progress: Callable[[float], None] | None = None, reference: Reference = Reference.C) -> dict[str, object]:
     """Two laws' ticks against each other, the controller generating reference (c) (CTRL_CMD REFERENCE C: the
-    preview law follows its plan, made before the first tick, ``plan_references``): p50 and p99 of each, their
-    ratios."""
+    preview law follows its plan, made before the first tick, ``plan_references``), or with ``Reference.SETPOINT``
+    on the streamed sine setpoints (tde-preview then runs the smooth law and the sine tracking both): p50 and p99 of
+    each, their ratios."""
     cost_us, nodes, _ = _alternating(tuple({"law": law, "plan_references": "c"} for law in laws),  # type: ignore
-                                     Reference.C, ticks, "laws", progress)
+                                     reference, ticks, f"laws-{reference.name}", progress)
     a, b = _p(cost_us[0][WARM_UP:]), _p(cost_us[1][WARM_UP:])
-    return {"laws": list(laws), "reference": "C", "ticks": ticks, "states": [n.core.state.name for n in nodes],
+    return {"laws": list(laws), "reference": reference.name, "ticks": ticks,
+            "states": [n.core.state.name for n in nodes],
             "tick_us": {laws[0]: a, laws[1]: b}, "ratio_p50": b["p50"] / a["p50"], "ratio_p99": b["p99"] / a["p99"]}
 
 
@@ -319,6 +321,7 @@ def run(ticks: int, realtime_s: float, rate_hz: float = 1000.0, progress: Callab
     out = tick_cost(ticks, progress=progress)
     out["sysid"] = sysid_cost(ticks)
     out["laws"] = law_cost(ticks)
+    out["laws_setpoint"] = law_cost(ticks, reference=Reference.SETPOINT)
     out["switch"] = switch_stall()
     out["realtime"] = realtime(realtime_s, replace(settings, rate_hz=rate_hz)) if realtime_s > 0 else None
     return out
