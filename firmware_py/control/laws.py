@@ -486,6 +486,22 @@ class TdePreview(_Smooth):
       S8  deflection limit   delta_d within +-delta_max
       S9  lag inversion      tau = delta_hat + (tau_p - delta_p) + g (delta_d - delta_hat): the plan's own command
                              when on plan, corrections reaching the rudder with T_c
+
+    On streamed setpoints (SETPOINT, or a generated reference whose plan is still being made) the "plan" is made per
+    sample, in closed form, from what YAW_SETPOINT carries (issue 26, the flight case):
+      F1  sine recogniser    means over T_sine (exponential window) of psi_d psi_d'', psi_d², psi_d''²:
+                             w² = -<psi_d psi_d''> / <psi_d²> (psi_d'' = -w² psi_d, least squares); a sine when
+                             1 - <psi_d psi_d''>² / (<psi_d²> <psi_d''²>) < SINE_RESIDUAL and its period is below
+                             SINE_PERIOD_MAX_S; amplitude A² = psi_d² + psi_d'² / w²
+      F2  inverse at w       H_delta = (-w² - j Q w - P) / (4 K) (eq. (1), all four rudders alike),
+                             H_tau = (1 + j w T_delta) H_delta (the rudder lag)
+      F3  feasible share     s = min(1, m delta_max / (A |H_tau|), m r_delta / (A |H_tau| w)), m the plan margin:
+                             the part of the sine the servo's deflection and slew limits deliver, in phase
+      F4  plan               psi_p = s psi_d, psi_p' = s psi_d'; tau_p, delta_p = Re(H) psi_p + Im(H) psi_p' / w
+                             (the phasor of the feasible sine times H), the yaw and rate taken d samples back by
+                             Taylor; then S1-S9 around it
+    Otherwise (a trapezium: psi_d'' = 0, no sine; a held setpoint) the command is tde-ismc-smooth's. Both run every
+    sample, so either is warm when the recogniser changes its mind; the command is the one it chooses.
     """
 
     uses_preview = True
