@@ -500,6 +500,8 @@ class TdePreview(_Smooth):
       F4  plan               psi_p = s psi_d, psi_p' = s psi_d'; tau_p, delta_p = Re(H) psi_p + Im(H) psi_p' / w
                              (the phasor of the feasible sine times H), the yaw and rate taken d samples back by
                              Taylor; then S1-S9 around it
+      F5  tracking loop      w = omega_fb (1 + (SINE_LOOP_GAIN - 1) max(0, 1 - s A |H_tau| / (m delta_max))): faster
+                             while the feasible sine leaves the rudder room, omega_fb when it takes all of it
     Otherwise (a trapezium: psi_d'' = 0, no sine; a held setpoint) the command is tde-ismc-smooth's. Both run every
     sample, so either is warm when the recogniser changes its mind; the command is the one it chooses.
     """
@@ -568,9 +570,9 @@ class TdePreview(_Smooth):
         return self._track(yaw_deg, yaw_rate_deg_s, tau_p, delta_p, psi_p, rate_p, tau_prev_deg)
 
     def _track(self, yaw_deg: Value, yaw_rate_deg_s: Value, tau_p: Value, delta_p: Value, psi_p: Value,
-               rate_p: Value, tau_prev_deg: Value) -> Value:
+               rate_p: Value, tau_prev_deg: Value, w: Value = None) -> Value:
         """S1-S9 around a plan: its command tau_p and deflection delta_p now, its yaw psi_p and rate psi_p' where the
-        feedback comes from (d samples back)."""
+        feedback comes from (d samples back); ``w`` the tracking loop's frequency [rad/s] (default omega_fb)."""
         m, dt = self.model, self.dt_s
         K, Cc, c = m.k, self.c_psi_c, m.c
         d = self.design.feedback_delay_samples
@@ -590,7 +592,7 @@ class TdePreview(_Smooth):
         self.de_prev = de
         self.de_1 = self.de_1 + self.a_omega * (de - self.de_1)
         self.de_f = self.de_f + self.a_omega * (self.de_1 - self.de_f)
-        w = self.omega_fb
+        w = self.omega_fb if w is None else w
         delta_d = (delta_p - Cc * (w * w * self.e_hat + 2.0 * w * self.de_f) / (K * m.c_psi)
                    - self.lambda_hat / K)  # S5
         o, limit = self.ops, self.design.rudder_limit_deg
@@ -632,7 +634,11 @@ class TdePreview(_Smooth):
         lag = self.design.feedback_delay_samples * dt  # the yaw and rate where the feedback comes from
         psi_back = psi_g - lag * rate_g - 0.5 * lag * lag * w2 * psi_g
         rate_back = rate_g + lag * w2 * psi_g - 0.5 * lag * lag * w2 * rate_g
-        tracked = self._track(yaw_deg, yaw_rate_deg_s, tau_p, delta_p, psi_back, rate_back, tau_prev_deg)
+        # F5: the tracking loop up to SINE_LOOP_GAIN times faster while the feasible sine leaves the rudder room
+        # (its command amplitude s A |H_tau| well below m delta_max); at the limit it would only fight the limit
+        room = o.maximum(1.0 - share * need / (self.plan_settings.margin * self.design.rudder_limit_deg), 0.0)
+        w_track = self.omega_fb * (1.0 + (SINE_LOOP_GAIN - 1.0) * room)
+        tracked = self._track(yaw_deg, yaw_rate_deg_s, tau_p, delta_p, psi_back, rate_back, tau_prev_deg, w_track)
         return o.where(self.locked, tracked, smooth)
 
 
@@ -644,6 +650,7 @@ SINE_FLOOR_DEG2 = 1e-6  # F1: below this mean square [deg², (deg/s²)²] the wi
 SINE_RESIDUAL = 0.02  # F1: 1 - corr² below this: a sine (a trapezium's psi_d'' = 0 never is)
 SINE_PERIOD_MAX_S = 60.0  # F1: slower motion is left to the smooth law
 SINE_WINDOW_S = 0.3  # F1: T_sine of the recogniser's means
+SINE_LOOP_GAIN = 2.0  # F5: the tracking loop's frequency with the whole rudder to spare, over omega_fb
 
 
 @dataclass(frozen=True)
