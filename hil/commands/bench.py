@@ -112,6 +112,9 @@ def _do_bench(args: argparse.Namespace) -> int:
           f"taken up {sw['latency_s']:g} s after the request), ticks on 1 ms deadlines, wall time: longest tick "  # type: ignore[index]
           f"{sw['longest_tick_us'] / 1000:.2f} ms over {sw['ticks']} ticks (p50 {sw['tick_us']['p50']:.0f} us, "  # type: ignore[index]
           f"p99 {sw['tick_us']['p99']:.0f} us)")  # type: ignore[index]
+    ws = sw["without_switch"]  # type: ignore[index]
+    print(f"  the same loop just before, no switch: longest tick {ws['longest_tick_us'] / 1000:.2f} ms over "
+          f"{ws['ticks']} ticks (p50 {ws['p50']:.0f} us, p99 {ws['p99']:.0f} us): the machine's own")
     for row in sw["switches"]:  # type: ignore[index]
         print(f"  to {row['reference']}: plan taken up after {row['ticks_to_plan']} ticks, longest tick "
               f"{row['longest_tick_us'] / 1000:.2f} ms (the QP alone, inline: {sw['qp_s'][row['reference']]:.3f} s)")  # type: ignore[index]
