@@ -383,6 +383,14 @@ def data_type(name: str) -> DataType:
                     (t.get_max_bitlen() + 7) // 8)
 
 
+def constants(name: str) -> dict[str, int | float]:
+    """The constants a DSDL type declares (also a type with no data type id, e.g. actuator.Command)."""
+    try:
+        return _constants(dronecan.TYPENAMES[name])
+    except KeyError:
+        raise KeyError(f"no DroneCAN data type {name!r} in the DSDL of the dronecan package") from None
+
+
 @functools.cache
 def profile() -> dict[str, DataType]:
     """Every data type of the profile by DSDL full name (generated once per process)."""

@@ -1,0 +1,246 @@
+"""The DroneCAN wire profile of the controller's links (pure: frames in, frames out, no bus, no clock).
+
+Actuators: the four rudders as one ``uavcan.equipment.actuator.ArrayCommand`` (``ActuatorCommander``), the servos'
+``uavcan.equipment.actuator.Status`` back (``ServoStatusReceiver``). Attitude: yaw and yaw rate from
+``uavcan.equipment.ahrs.Solution`` (``AttitudeReceiver``). The plant's side of the same links (``servo_status``,
+``ahrs_solution``) is here too, so both ends share one codec. Data types, ids and layouts: ``firmware_py.wire.dsdl``
+(the DSDL); frames: ``firmware_py.wire.transfer``.
+
+The controller's values stay the DBC's (``RudderCmd`` in degrees, ``YawFeedback`` in degrees and deg/s); this
+module converts at the edge:
+
+* UNITLESS command: ``delta / full_deflection_deg`` in [-1, 1] (what AP_Periph servo nodes accept); POSITION:
+  radians. The rudders arrive already limited (deflection, slew, neutral on stop, failsafe: the controller's safety
+  layer), so the wire carries exactly what the DBC path would, rounded to float16.
+* yaw from the quaternion (x, y, z, w): ``psi = atan2(2 (w z + x y), 1 - 2 (y^2 + z^2))``, unwrapped against the
+  previous accepted yaw (the DBC's YAW is continuous over turns); yaw rate: ``angular_velocity[2]`` (body z).
+
+DroneCAN has no end-to-end protection; what it has is used: the transfer CRC, toggle and start/end bits
+(``transfer.Reassembler``), and the transfer id as the alive counter, with the DBC path's receiver semantics
+(``codec.MAX_DELTA_COUNTER``: a repeated transfer id is stale, a step of 2..3 counts the lost transfers, a larger
+jump is refused once and resynchronises). Plausibility: finite values, a unit quaternion (within
+``QUATERNION_NORM_TOLERANCE``, float16 rounding being far inside it), yaw and yaw rate within the DBC's ranges.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from firmware_py.wire import dbc, dsdl, transfer
+from firmware_py.wire.codec import MAX_DELTA_COUNTER, Accepted, Rejected, RejectReason
+from firmware_py.wire.messages import FeedbackStatus, RudderCmd, YawFeedback
+
+ARRAY_COMMAND = "uavcan.equipment.actuator.ArrayCommand"
+ACTUATOR_STATUS = "uavcan.equipment.actuator.Status"
+AHRS_SOLUTION = "uavcan.equipment.ahrs.Solution"
+_COMMAND = dsdl.constants("uavcan.equipment.actuator.Command")
+COMMAND_TYPES = {"unitless": int(_COMMAND["COMMAND_TYPE_UNITLESS"]), "position": int(_COMMAND["COMMAND_TYPE_POSITION"])}
+QUATERNION_NORM_TOLERANCE = 0.01
+_YAW_RANGE = dbc.signal_range("YAW_FEEDBACK", "YAW")
+_YAW_RATE_RANGE = dbc.signal_range("YAW_FEEDBACK", "YAW_RATE")
+_VALID = FeedbackStatus(3)  # YAW_VALID | YAW_RATE_VALID
+
+
+def _check_node_id(node_id: int, what: str) -> None:
+    if not isinstance(node_id, int) or not 1 <= node_id <= 127:
+        raise ValueError(f"{what} node id {node_id!r} outside 1..127")
+
+
+@dataclass
+class ActuatorCommander:
+    """``RudderCmd`` -> the frames of one ArrayCommand from node ``node_id`` (its transfer id counts modulo 32)."""
+
+    node_id: int
+    actuator_ids: tuple[int, int, int, int] = (1, 2, 3, 4)
+    command_type: str = "unitless"
+    full_deflection_deg: float = 35.0
+    priority: int = transfer.PRIORITY_HIGH
+    transfer_id: int = 0
+    _type: dsdl.DataType = field(init=False, repr=False)
+    _can_id: int = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        _check_node_id(self.node_id, "controller")
+        if len(self.actuator_ids) != 4 or len(set(self.actuator_ids)) != 4:
+            raise ValueError(f"four distinct actuator ids needed, got {list(self.actuator_ids)}")
+        if not all(isinstance(a, int) and 0 <= a <= 255 for a in self.actuator_ids):
+            raise ValueError(f"actuator ids are uint8 (0..255), got {list(self.actuator_ids)}")
+        if self.command_type not in COMMAND_TYPES:
+            raise ValueError(f"command type {self.command_type!r}: choose one of {', '.join(COMMAND_TYPES)}")
+        if not self.full_deflection_deg > 0:
+            raise ValueError(f"full deflection {self.full_deflection_deg!r} deg must be positive")
+        self._type = dsdl.data_type(ARRAY_COMMAND)
+        self._can_id = transfer.message_id(self.priority, self._type.data_type_id, self.node_id)
+        self._code = COMMAND_TYPES[self.command_type]
+        self._scale = (1.0 / self.full_deflection_deg if self.command_type == "unitless" else math.pi / 180.0)
+
+    @property
+    def can_id(self) -> int:
+        return self._can_id
+
+    def command_values(self, cmd: RudderCmd) -> list[float]:
+        """The four command values before float16 rounding (unitless or rad)."""
+        return [d * self._scale for d in cmd.rudder_deg]
+
+    def frames(self, cmd: RudderCmd) -> list[bytes]:
+        """The frames (data bytes, all with ``can_id``) of the next ArrayCommand; advances the transfer id."""
+        payload = self._type.message.encode({"commands": [  # type: ignore[union-attr]
+            {"actuator_id": a, "command_type": self._code, "command_value": d * self._scale}
+            for a, d in zip(self.actuator_ids, cmd.rudder_deg, strict=True)]})
+        out = transfer.frames(payload, self.transfer_id, self._type.crc_seed)
+        self.transfer_id = (self.transfer_id + 1) % transfer.TRANSFER_ID_MODULO
+        return out
+
+    def rudder_deg(self, commands: Sequence[dict[str, object]]) -> tuple[float, ...]:
+        """The rudders (deg) a decoded ArrayCommand carries for this commander's actuators (the inverse)."""
+        by_id = {c["actuator_id"]: c for c in commands}
+        return tuple(float(by_id[a]["command_value"]) / self._scale for a in self.actuator_ids)  # type: ignore
+
+
+class _Sequence:
+    """The transfer id as an alive counter (the DBC receiver's semantics, modulo 32)."""
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+
+    def check(self, tid: int) -> tuple[RejectReason | None, int]:
+        if self.last is None:
+            self.last = tid
+            return None, 0
+        delta = (tid - self.last) % transfer.TRANSFER_ID_MODULO
+        if delta == 0:
+            return RejectReason.STALE_COUNTER, 0
+        self.last = tid
+        if delta > MAX_DELTA_COUNTER:
+            return RejectReason.COUNTER_JUMP, 0
+        return None, delta - 1
+
+
+def quaternion_yaw_deg(x: float, y: float, z: float, w: float) -> float:
+    """The yaw (deg, in (-180, 180]) of the unit quaternion x, y, z, w (z-y-x Tait-Bryan angles)."""
+    return math.degrees(math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
+class AttitudeReceiver:
+    """29-bit frames -> ``YawFeedback`` from the AHRS node (``ahrs_node_id``; None: any source).
+
+    ``feed`` returns ``Accepted(YawFeedback)`` on a complete, verified, plausible Solution, ``Rejected`` on a refused
+    frame or transfer (the reasons are the DBC path's, so the controller counts them alike), None while a transfer
+    is under way or for another data type. Counters: ``transfers``, ``rejected``, ``lost``."""
+
+    def __init__(self, ahrs_node_id: int | None = None) -> None:
+        if ahrs_node_id is not None:
+            _check_node_id(ahrs_node_id, "AHRS")
+        self.ahrs_node_id = ahrs_node_id
+        self._type = dsdl.data_type(AHRS_SOLUTION)
+        self._rx = transfer.Reassembler({(self._type.data_type_id, False): self._type.crc_seed})
+        self._sequences: dict[int, _Sequence] = {}
+        self._yaw_deg: float | None = None
+        self.transfers = self.rejected = self.lost = 0
+
+    def _refuse(self, reason: RejectReason, can_id: int, detail: str) -> Rejected:
+        self.rejected += 1
+        return Rejected(reason, can_id, detail)
+
+    def feed(self, can_id: int, data: bytes | bytearray) -> Accepted | Rejected | None:
+        header = transfer.Header.of(can_id)
+        if header.is_service or header.data_type_id != self._type.data_type_id or header.source == 0:
+            return None
+        if self.ahrs_node_id is not None and header.source != self.ahrs_node_id:
+            return None
+        got = self._rx.feed(can_id, data)
+        if got is None:
+            return None
+        if isinstance(got, transfer.Dropped):
+            reason = RejectReason.CRC_MISMATCH if got.fault is transfer.TransferFault.CRC_MISMATCH \
+                else RejectReason.MALFORMED
+            return self._refuse(reason, can_id, f"ahrs.Solution transfer: {got.fault.value}")
+        sequence = self._sequences.setdefault(header.source, _Sequence())
+        problem, lost = sequence.check(got.transfer_id)
+        if problem is not None:
+            return self._refuse(problem, can_id, f"ahrs.Solution transfer id {got.transfer_id}")
+        try:
+            value = self._type.message.decode(got.payload)  # type: ignore[union-attr]
+        except ValueError as exc:
+            return self._refuse(RejectReason.MALFORMED, can_id, str(exc))
+        x, y, z, w = value["orientation_xyzw"]
+        rate_deg_s = math.degrees(value["angular_velocity"][2])
+        if not all(math.isfinite(v) for v in (x, y, z, w, rate_deg_s)):
+            return self._refuse(RejectReason.NOT_FINITE, can_id, "ahrs.Solution: not finite")
+        norm = math.sqrt(x * x + y * y + z * z + w * w)
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            return self._refuse(RejectReason.OUT_OF_RANGE, can_id, f"ahrs.Solution: |q| = {norm:.4f}, not a unit "
+                                f"quaternion (tolerance {QUATERNION_NORM_TOLERANCE})")
+        yaw = quaternion_yaw_deg(x, y, z, w)
+        if self._yaw_deg is not None:  # unwrap: the nearest turn to the last accepted yaw
+            yaw = self._yaw_deg + (yaw - self._yaw_deg + 180.0) % 360.0 - 180.0
+        if not _YAW_RANGE[0] <= yaw <= _YAW_RANGE[1] or not _YAW_RATE_RANGE[0] <= rate_deg_s <= _YAW_RATE_RANGE[1]:
+            return self._refuse(RejectReason.OUT_OF_RANGE, can_id, f"ahrs.Solution: yaw {yaw:.3f} deg or rate "
+                                f"{rate_deg_s:.3f} deg/s outside the YAW_FEEDBACK ranges")
+        self._yaw_deg = yaw
+        self.transfers += 1
+        self.lost += lost
+        return Accepted(YawFeedback(yaw, rate_deg_s, _VALID), lost, can_id)
+
+
+@dataclass
+class ServoStatusReceiver:
+    """``actuator.Status`` from the servos: decoded, counted, the last position (rad; NaN where not reported) per
+    actuator id of ``actuator_ids``."""
+
+    actuator_ids: tuple[int, ...] = (1, 2, 3, 4)
+    received: int = 0
+    rejected: int = 0
+    positions_rad: dict[int, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self._type = dsdl.data_type(ACTUATOR_STATUS)
+        self._rx = transfer.Reassembler({(self._type.data_type_id, False): self._type.crc_seed})
+
+    def feed(self, can_id: int, data: bytes | bytearray) -> dict[str, object] | None:
+        header = transfer.Header.of(can_id)
+        if header.is_service or header.data_type_id != self._type.data_type_id:
+            return None
+        got = self._rx.feed(can_id, data)
+        if got is None:
+            return None
+        if isinstance(got, transfer.Dropped):
+            self.rejected += 1
+            return None
+        try:
+            value = self._type.message.decode(got.payload)  # type: ignore[union-attr]
+        except ValueError:
+            self.rejected += 1
+            return None
+        self.received += 1
+        if value["actuator_id"] in self.actuator_ids:
+            self.positions_rad[value["actuator_id"]] = value["position"]  # type: ignore[index]
+        return value
+
+
+# --- the plant's side of the links ------------------------------------------------------------------------
+
+
+def servo_status(node_id: int, actuator_id: int, position_deg: float, transfer_id: int,
+                 priority: int = transfer.PRIORITY_MEDIUM) -> tuple[int, list[bytes]]:
+    """(identifier, frames) of one servo's ``actuator.Status`` (position in rad; force, speed unknown: NaN)."""
+    _check_node_id(node_id, "servo")
+    t = dsdl.data_type(ACTUATOR_STATUS)
+    payload = t.message.encode({"actuator_id": actuator_id, "position": math.radians(position_deg),  # type: ignore
+                                "force": math.nan, "speed": math.nan,
+                                "power_rating_pct": t.constants["POWER_RATING_PCT_UNKNOWN"]})
+    return transfer.message_id(priority, t.data_type_id, node_id), transfer.frames(payload, transfer_id, t.crc_seed)
+
+
+def ahrs_solution(node_id: int, yaw_deg: float, yaw_rate_deg_s: float, transfer_id: int, timestamp_us: int = 0,
+                  priority: int = transfer.PRIORITY_HIGH) -> tuple[int, list[bytes]]:
+    """(identifier, frames) of the AHRS node's ``ahrs.Solution`` for a yaw-only attitude (no covariances)."""
+    _check_node_id(node_id, "AHRS")
+    t = dsdl.data_type(AHRS_SOLUTION)
+    half = math.radians(yaw_deg) / 2.0
+    payload = t.message.encode({  # type: ignore[union-attr]
+        "timestamp": {"usec": timestamp_us}, "orientation_xyzw": [0.0, 0.0, math.sin(half), math.cos(half)],
+        "angular_velocity": [0.0, 0.0, math.radians(yaw_rate_deg_s)], "linear_acceleration": [0.0, 0.0, 0.0]})
+    return transfer.message_id(priority, t.data_type_id, node_id), transfer.frames(payload, transfer_id, t.crc_seed)
