@@ -38,7 +38,8 @@ from firmware_py.control.plan import PlanSettings
 from firmware_py.wire import dbc
 from firmware_py.wire.messages import LAW_NAMES
 
-SECTIONS = ("controller", "realtime", "limits", "model", "gains", "smooth", "preview", "sysid")
+SECTIONS = ("controller", "realtime", "limits", "model", "gains", "smooth", "preview", "sysid", "wire", "dronecan")
+WIRE_PROFILES = ("dbc", "dronecan")  # per link: the project's DBC frames, or DroneCAN (firmware_py.wire.profile)
 RUDDER_SIGNAL = ("RUDDER_CMD", "RUDDER_1")  # the wire range of every rudder command
 
 
@@ -192,6 +193,30 @@ class ControllerSettings:
     sysid_start_s: float = _key(SYSID_DEFAULTS["start_s"], "sysid", "seconds of TRACKING before it starts", unit="s",
                                 low=0.0, high=1e6)
 
+    # the wire profile of each link (the flight computer's link, CTRL_CMD .. CTRL_STATUS, is always the DBC's)
+    actuators: str = _key("dbc", "wire", "the rudder servos' link: dbc (RUDDER_CMD) or dronecan (one "
+                          "uavcan.equipment.actuator.ArrayCommand of the four rudders)", choices=WIRE_PROFILES)
+    attitude: str = _key("dbc", "wire", "the yaw feedback's link: dbc (YAW_FEEDBACK) or dronecan "
+                         "(uavcan.equipment.ahrs.Solution)", choices=WIRE_PROFILES)
+    node_id: int = _key(10, "dronecan", "this controller's DroneCAN node id (the source of its ArrayCommands)",
+                        kind=int, low=1, high=127)
+    ahrs_node_id: int = _key(0, "dronecan", "the AHRS node whose ahrs.Solution is the yaw feedback (0: any node)",
+                             kind=int, low=0, high=127)
+    actuator_id_1: int = _key(1, "dronecan", "actuator_id of rudder 1 in the ArrayCommand (ArduPilot: servo "
+                              "index + 1; PX4: 0-based)", kind=int, low=0, high=255)
+    actuator_id_2: int = _key(2, "dronecan", "actuator_id of rudder 2", kind=int, low=0, high=255)
+    actuator_id_3: int = _key(3, "dronecan", "actuator_id of rudder 3", kind=int, low=0, high=255)
+    actuator_id_4: int = _key(4, "dronecan", "actuator_id of rudder 4", kind=int, low=0, high=255)
+    command_type: str = _key("unitless", "dronecan", "unitless: +-1 = rudder_limit_deg (what AP_Periph servo nodes "
+                             "accept); position: radians", choices=("unitless", "position"))
+    actuator_rate_hz: float = _key(400.0, "dronecan", "ArrayCommand send rate in timer timing (at most rate_hz; "
+                                   "in feedback timing every step answers): servos are fed at 50-400 Hz",
+                                   unit="Hz", low=1.0, high=10000.0)
+
+    @property
+    def actuator_ids(self) -> tuple[int, int, int, int]:
+        return (self.actuator_id_1, self.actuator_id_2, self.actuator_id_3, self.actuator_id_4)
+
     @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
@@ -327,6 +352,10 @@ def build(file: Path | None = None, **overrides: Any) -> ControllerSettings:
         raise ConfigError(f"[controller] feedback_timeout_ms = {settings.feedback_timeout_ms:g} is shorter than one "
                           f"period at rate_hz = {settings.rate_hz:g} ({1000 / settings.rate_hz:g} ms): every tick "
                           "would time out; allowed range is [one period, 60000] ms")
+    ids = settings.actuator_ids
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"[dronecan] actuator_id_1..4 = {list(ids)}: two rudders with one actuator id; allowed are "
+                          "four different whole numbers in [0, 255]")
     if settings.sysid_signal != SYSID_NONE:
         if settings.sysid_amplitude_deg > settings.sysid_max_amplitude_deg:
             raise ConfigError(f"[sysid] sysid_amplitude_deg = {settings.sysid_amplitude_deg:g} is above "

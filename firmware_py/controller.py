@@ -71,6 +71,7 @@ from firmware_py.wire.messages import (
 
 E2E_REASONS = frozenset({RejectReason.CRC_MISMATCH, RejectReason.STALE_COUNTER, RejectReason.COUNTER_JUMP})
 NEUTRAL = (0.0, 0.0, 0.0, 0.0)
+_LAST_STANDARD_ID = 0x7FF  # the DBC's frames are 11-bit; a DroneCAN frame's identifier is 29-bit
 FEEDBACK_VALID = FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID
 # fault and status bits as plain ints: IntFlag operations cost about 1 us each on the hot path
 _FEEDBACK_VALID = int(FEEDBACK_VALID)
@@ -177,7 +178,8 @@ class ControllerCore:
             self.rejections[result.reason] += 1
             if result.reason in E2E_REASONS:
                 self.e2e.add(now_s)
-                if result.frame_id == self._feedback_id:
+                # a refused 29-bit frame is an ahrs.Solution: the one DroneCAN transfer the controller judges
+                if result.frame_id == self._feedback_id or result.frame_id > _LAST_STANDARD_ID:
                     self.valid_streak = 0
             return None
         self.lost_frames += result.lost_frames

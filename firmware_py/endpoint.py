@@ -5,6 +5,12 @@ what this node sends) and ``Decoder`` (which owns the counter references of what
 nor receiving raises into the node's loop: a failed send (ENOBUFS, a full queue, bus-off, a link that is down) or
 receive (ENETDOWN when the link goes down) is counted and logged (throttled), and the node decides what it means
 (``on_receive_error``; ``send`` returns how many sends failed).
+
+A link on the DroneCAN profile (``[wire] actuators`` / ``attitude``) is a second codec behind the same endpoint
+(``firmware_py.wire.profile.DroneCanLink``): ``send`` hands it each message first (it returns the 29-bit frames that
+replace the message, or None: the DBC frame goes out), ``decode`` hands it each 29-bit data frame (it returns the
+DBC path's ``Accepted``/``Rejected`` of the message the transfer stands for, or None: a transfer under way, or a
+frame the node does not consume). The nodes above see the same typed messages on either profile.
 """
 
 from __future__ import annotations
@@ -13,11 +19,16 @@ import logging
 import signal
 import time
 from collections.abc import Callable, Iterable, Sequence
+from typing import TYPE_CHECKING
 
 import can
 
-from firmware_py.wire.codec import Decoder, Encoder
+from firmware_py.config import ControllerSettings
+from firmware_py.wire.codec import Decoder, DecodeResult, Encoder
 from firmware_py.wire.messages import Message
+
+if TYPE_CHECKING:  # the DroneCAN profile (and the dronecan package's DSDL) is imported only where a link uses it
+    from firmware_py.wire.profile import DroneCanLink
 
 #: Signals that stop a node cleanly: Ctrl-C, systemd/kill, and a closed terminal (an ssh session dropping).
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -46,11 +57,12 @@ class BusEndpoint:
     """A python-can bus with the contract's encoder and decoder."""
 
     def __init__(self, bus: can.BusABC, log: logging.Logger,
-                 on_receive_error: Callable[[], None] | None = None) -> None:
+                 on_receive_error: Callable[[], None] | None = None, link: DroneCanLink | None = None) -> None:
         self.bus = bus
         self.log = log
         self.encoder = Encoder()
         self.decoder = Decoder()
+        self.link = link
         self.receive_failures = 0
         self.on_receive_error = on_receive_error
         self._send_warning = Throttled(log)
@@ -68,6 +80,14 @@ class BusEndpoint:
                 self.on_receive_error()
             return None
 
+    def decode(self, frame: can.Message) -> DecodeResult | None:
+        """The message a received frame stands for (``Decoder.decode_can``; a 29-bit data frame: the DroneCAN
+        link's, None while its transfer is under way or when the node does not consume it)."""
+        if (self.link is not None and frame.is_extended_id and not frame.is_error_frame
+                and not frame.is_remote_frame and not frame.is_fd):
+            return self.link.take(frame.arbitration_id, frame.data)
+        return self.decoder.decode_can(frame)
+
     def drain(self, take: Callable[[can.Message], object]) -> None:
         """Hand every frame already received to ``take``, without blocking."""
         while (frame := self.recv(0.0)) is not None:
@@ -77,12 +97,30 @@ class BusEndpoint:
         """Encode and send each message; returns those whose send failed (each is logged, none raises; nothing is
         allocated when every send goes through)."""
         failed: list[Message] | tuple[()] = ()
+        link = self.link
         for msg in messages:
             try:
-                self.bus.send(self.encoder.encode_can(msg), timeout=timeout_s)
+                frames = None if link is None else link.frames(msg)
+                if frames is None:
+                    self.bus.send(self.encoder.encode_can(msg), timeout=timeout_s)
+                else:
+                    for can_id, data in frames:
+                        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=True),
+                                      timeout=timeout_s)
             except (can.CanError, OSError) as exc:
                 failed = [*failed, msg]
                 self._send_warning.warning("send of %s failed: %s", type(msg).__name__, exc)
+        return failed
+
+    def send_frames(self, frames: Iterable[tuple[int, bytes]], timeout_s: float = 0.0) -> int:
+        """Send 29-bit data frames (identifier, data) as they are; returns how many sends failed (logged)."""
+        failed = 0
+        for can_id, data in frames:
+            try:
+                self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=True), timeout=timeout_s)
+            except (can.CanError, OSError) as exc:
+                failed += 1
+                self._send_warning.warning("send of a DroneCAN frame %#x failed: %s", can_id, exc)
         return failed
 
     def close(self) -> None:
@@ -94,6 +132,27 @@ class BusEndpoint:
             self.bus.shutdown()
         except Exception as exc:
             self.log.warning("closing the bus failed: %s", exc)
+
+
+def dronecan_link(role: str, settings: ControllerSettings, *, ahrs_node_id: int = 30,
+                  servo_node_id: int = 40) -> DroneCanLink | None:
+    """The DroneCAN side of a node's endpoint from the controller's ``[wire]`` and ``[dronecan]`` keys, or None
+    when both links are on the DBC. The plant plays the AHRS (``ahrs_node_id``, unless the controller names one)
+    and the four servos (``servo_node_id`` + 0..3)."""
+    if settings.actuators == "dbc" and settings.attitude == "dbc":
+        return None
+    from firmware_py.wire.profile import CONTROLLER, DroneCanLink, LinkSettings
+
+    link = LinkSettings(
+        actuators=settings.actuators == "dronecan", attitude=settings.attitude == "dronecan",
+        node_id=settings.node_id,
+        ahrs_node_id=settings.ahrs_node_id if role == CONTROLLER else (settings.ahrs_node_id or ahrs_node_id),
+        actuator_ids=settings.actuator_ids, command_type=settings.command_type,
+        full_deflection_deg=settings.rudder_limit_deg,
+        actuator_every=1.0 if settings.timing == "feedback" else min(1.0, settings.actuator_rate_hz
+                                                                       / settings.rate_hz),
+        servo_node_id=servo_node_id)
+    return DroneCanLink(role, link)
 
 
 def install_stop_handlers(stop: Callable[[signal.Signals], None]) -> None:

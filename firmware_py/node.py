@@ -28,7 +28,7 @@ from hdrh.histogram import HdrHistogram
 
 from firmware_py.config import ControllerSettings
 from firmware_py.controller import ControllerCore, TickReport
-from firmware_py.endpoint import BusEndpoint, Throttled, install_stop_handlers
+from firmware_py.endpoint import BusEndpoint, Throttled, dronecan_link, install_stop_handlers
 from firmware_py.realtime import quiet_collector
 from firmware_py.scheduler import DeadlineScheduler
 from firmware_py.sdnotify import Notifier
@@ -121,7 +121,8 @@ class ControllerNode:
         sleep: Callable[[float], None] = time.sleep,
         notifier: Notifier | None = None,
     ) -> None:
-        self.endpoint = BusEndpoint(bus, log, on_receive_error=lambda: self.core.on_bus_error(self.now_s))
+        self.endpoint = BusEndpoint(bus, log, on_receive_error=lambda: self.core.on_bus_error(self.now_s),
+                                    link=dronecan_link("controller", settings))
         # systemd supervision (Type=notify, WatchdogSec=): a no-op outside systemd; on the wall clock
         self.notifier = notifier if notifier is not None else Notifier(None)
         self._ready = False
@@ -146,7 +147,8 @@ class ControllerNode:
             self.core.on_bus_error(now_s)
             busoff = frame.arbitration_id & CAN_ERR_BUSOFF
             self._error_frame_warning.warning("%s on the bus: %s", "bus-off" if busoff else "error frame", frame)
-        return self.core.on_frame(self.endpoint.decoder.decode_can(frame), now_s)
+        result = self.endpoint.decode(frame)
+        return None if result is None else self.core.on_frame(result, now_s)
 
     def _receive_now(self, frame: can.Message) -> None:
         self.receive(frame, self.now_s)

@@ -75,6 +75,8 @@ class HilRun:
     startup_timeout_s: float = 120.0
     sysid: str | None = None  # the flight computer's excitation request (duav plant --sysid)
     config: Path | None = None  # the controller's configuration file (duav controller --config)
+    actuators: str | None = None  # the wire profile of the servos' link (None: the configuration's, dbc)
+    attitude: str | None = None  # the wire profile of the feedback's link (None: the configuration's, dbc)
 
 
 def controller_settings(run: HilRun) -> config.ControllerSettings:
@@ -89,7 +91,7 @@ def controller_settings(run: HilRun) -> config.ControllerSettings:
         run.config, law=run.law, rate_hz=run.rate_hz, timing="feedback" if run.lockstep else "timer",
         feedback_timeout_ms=None if run.lockstep else realtime_feedback_timeout_ms(run.rate_hz),
         rudder_limit_deg=min(servo.rudder_limit_deg, dbc.signal_range("RUDDER_CMD", "RUDDER_1")[1]),
-        rudder_rate_limit_deg_s=servo.rudder_rate_limit_deg_s,
+        rudder_rate_limit_deg_s=servo.rudder_rate_limit_deg_s, actuators=run.actuators, attitude=run.attitude,
     )
 
 
@@ -100,6 +102,7 @@ def controller_argv(run: HilRun) -> list[str]:
             "--law", run.law, "--rate-hz", str(run.rate_hz), "--timing", s.timing, "--feedback-timeout-ms",
             str(s.feedback_timeout_ms), "--rudder-limit-deg", str(s.rudder_limit_deg), "--rudder-rate-limit-deg-s",
             "inf" if math.isinf(s.rudder_rate_limit_deg_s) else str(s.rudder_rate_limit_deg_s),
+            "--actuators", s.actuators, "--attitude", s.attitude,
             *(["--config", str(run.config)] if run.config is not None else [])]
 
 
@@ -116,6 +119,9 @@ def plant_argv(run: HilRun) -> list[str]:
         argv += ["--fault", f]
     if run.sysid is not None:
         argv += ["--sysid", run.sysid]
+    s = controller_settings(run)
+    argv += ["--actuators", s.actuators, "--attitude", s.attitude, "--rudder-limit-deg", str(s.rudder_limit_deg),
+             *(["--config", str(run.config)] if run.config is not None else [])]
     return argv
 
 
@@ -205,7 +211,10 @@ def run_virtual(run: HilRun, log_path: Path) -> None:
                      lockstep=run.lockstep, duration_s=run.duration_s, faults=faults_mod.parse(run.faults),
                      setpoint_every=1 if run.lockstep else 2, sysid=sysid, sysid_start_s=sysid_start_s,
                      reference_source=run.reference_source)
-    plant = PlantNode(can.Bus(interface="virtual", channel=channel), core)
+    from firmware_py.endpoint import dronecan_link
+
+    plant = PlantNode(can.Bus(interface="virtual", channel=channel), core,
+                      link=dronecan_link("plant", ctrl.settings))
     try:
         if not run.lockstep:
             time.sleep(0.05)  # the controller thread is up at once; let it send its first status

@@ -16,6 +16,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import can
 
@@ -23,6 +24,9 @@ from firmware_py.endpoint import BusEndpoint, install_stop_handlers
 from firmware_py.scheduler import DeadlineScheduler
 from firmware_py.wire.messages import ModeReq
 from hil.plant_core import PlantCore, PlantSummary
+
+if TYPE_CHECKING:
+    from firmware_py.wire.profile import DroneCanLink
 
 log = logging.getLogger("duav.plant")
 ARM_CTRL_CMD_EVERY = 100  # pre-roll: repeat CTRL_CMD ARM every this many idle feedback frames
@@ -33,8 +37,8 @@ class PlantNode:
 
     def __init__(self, bus: can.BusABC, core: PlantCore, *, answer_timeout_s: float = 2.0,
                  arm_timeout_s: float = 60.0, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
-        self.endpoint = BusEndpoint(bus, log)
+                 sleep: Callable[[float], None] = time.sleep, link: DroneCanLink | None = None) -> None:
+        self.endpoint = BusEndpoint(bus, log, link=link)  # link: the DroneCAN profile's AHRS and servos
         self.bus = bus
         self.core = core
         self.answer_timeout_s = answer_timeout_s
@@ -50,7 +54,10 @@ class PlantNode:
     def take(self, frame: can.Message, sim_s: float) -> bool:
         """Decode one received frame into the core; True if it was a valid RUDDER_CMD."""
         previous = self.core.controller_state
-        answered = self.core.on_frame(self.endpoint.decoder.decode_can(frame), sim_s)
+        result = self.endpoint.decode(frame)
+        if result is None:  # a DroneCAN transfer under way, or a frame the plant does not consume
+            return False
+        answered = self.core.on_frame(result, sim_s)
         if self.core.controller_state != previous:
             log.info("controller state %s", self.core.controller_state.name)  # type: ignore[union-attr]
         return answered
@@ -101,6 +108,8 @@ class PlantNode:
         self.send(*frames)
         if fb is not None:
             self.send(fb)
+            if self.endpoint.link is not None:  # the DroneCAN servos' actuator.Status, at their own rate
+                self.endpoint.send_frames(self.endpoint.link.servo_statuses(), timeout_s=0.1)
             if wait_answer:
                 self.wait_answer(t)
         core.advance(k)

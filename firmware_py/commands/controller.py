@@ -50,6 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="rudder deflection limit [deg] (default: 35)")
     p.add_argument("--rudder-rate-limit-deg-s", type=config_key("rudder_rate_limit_deg_s"), metavar="DEG_S",
                    help="rudder slew-rate limit [deg/s], or inf (default: 400)")
+    add_wire_arguments(p)
+    p.add_argument("--node-id", type=config_key("node_id"), metavar="N",
+                   help="this controller's DroneCAN node id, 1..127 (default: 10)")
     p.add_argument("--autostart", action="store_true", help="arm and track at boot without waiting for CTRL_CMD")
     p.add_argument("--sysid", type=sysid_spec, metavar="SIGNAL[:FIELD=VALUE,...]",
                    help="an excitation the controller starts itself, once, after start_s of TRACKING (the [sysid] "
@@ -66,6 +69,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--print-config", action="store_true", help="print the commented configuration file (every "
                    "key with its unit, range and default) and exit")
     p.add_argument("--verbose", action="store_true", help="debug logging")
+
+
+def add_wire_arguments(p: argparse.ArgumentParser) -> None:
+    """``--actuators`` and ``--attitude``: the wire profile of each link (the ``[wire]`` keys; default: the
+    configuration's, dbc)."""
+    p.add_argument("--actuators", type=config_key("actuators"), metavar="dbc|dronecan",
+                   help="the rudder servos' link: dbc (RUDDER_CMD) or dronecan (one actuator.ArrayCommand of the four "
+                   "rudders, the [dronecan] keys) (default: dbc)")
+    p.add_argument("--attitude", type=config_key("attitude"), metavar="dbc|dronecan",
+                   help="the yaw feedback's link: dbc (YAW_FEEDBACK) or dronecan (ahrs.Solution) (default: dbc)")
 
 
 def sysid_spec(text: str) -> dict[str, object]:
@@ -104,6 +117,7 @@ def _do_controller(args: argparse.Namespace) -> int:
         Path(file) if file else None,
         rate_hz=args.rate_hz, law=args.law, timing=args.task_timing, feedback_timeout_ms=args.feedback_timeout_ms,
         rudder_limit_deg=args.rudder_limit_deg, rudder_rate_limit_deg_s=args.rudder_rate_limit_deg_s,
+        actuators=args.actuators, attitude=args.attitude, node_id=args.node_id,
         **(args.sysid or {}),
     )
     if args.check_config:

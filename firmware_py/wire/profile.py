@@ -244,3 +244,151 @@ def ahrs_solution(node_id: int, yaw_deg: float, yaw_rate_deg_s: float, transfer_
         "timestamp": {"usec": timestamp_us}, "orientation_xyzw": [0.0, 0.0, math.sin(half), math.cos(half)],
         "angular_velocity": [0.0, 0.0, math.radians(yaw_rate_deg_s)], "linear_acceleration": [0.0, 0.0, 0.0]})
     return transfer.message_id(priority, t.data_type_id, node_id), transfer.frames(payload, transfer_id, t.crc_seed)
+
+
+# --- one node's DroneCAN side, behind its bus endpoint ----------------------------------------------------
+
+
+CONTROLLER, PLANT = "controller", "plant"
+
+
+@dataclass
+class LinkSettings:
+    """Which of a node's links speak DroneCAN and how (the controller's ``[wire]`` and ``[dronecan]`` keys).
+
+    ``actuator_every``: ArrayCommands per tick (``actuator_rate_hz / rate_hz``, at most 1; 1 in feedback timing).
+    The plant's nodes: the AHRS is ``ahrs_node_id`` (0 on the controller's side: any), servo k is
+    ``servo_node_id + k``, each answering the ArrayCommand with its ``actuator.Status`` every ``status_every``
+    commands (its position: the command it last received, the HIL's servos having no encoder of their own)."""
+
+    actuators: bool = False
+    attitude: bool = False
+    node_id: int = 10
+    ahrs_node_id: int = 0
+    actuator_ids: tuple[int, int, int, int] = (1, 2, 3, 4)
+    command_type: str = "unitless"
+    full_deflection_deg: float = 35.0
+    actuator_every: float = 1.0
+    servo_node_id: int = 40
+    status_every: int = 100
+
+    @property
+    def any(self) -> bool:
+        return self.actuators or self.attitude
+
+
+class DroneCanLink:
+    """The DroneCAN side of a node's endpoint: ``frames(msg)`` is None for a message the DBC carries, else the
+    (identifier, data) frames that replace it (possibly none: a command between two actuator sends); ``take``
+    turns a 29-bit frame into the DBC path's ``Accepted``/``Rejected`` of the message it stands for, or None (a
+    transfer under way, or nothing this node consumes).
+
+    The controller: ``RudderCmd`` out as ArrayCommand (at ``actuator_every``; a neutral command that follows a
+    non-neutral one goes out at once, so neutral on stop or failsafe is never held back), ``ahrs.Solution`` in as
+    ``YawFeedback``, ``actuator.Status`` in, counted. The plant: ``YawFeedback`` out as the AHRS node's Solution
+    (and the servos' Status), ArrayCommand in as ``RudderCmd``."""
+
+    def __init__(self, role: str, settings: LinkSettings) -> None:
+        if role not in (CONTROLLER, PLANT):
+            raise ValueError(f"role {role!r}: controller or plant")
+        self.role, self.settings = role, settings
+        s = settings
+        controller_id = s.node_id
+        self.commander = ActuatorCommander(controller_id, s.actuator_ids, s.command_type, s.full_deflection_deg)
+        self.attitude = AttitudeReceiver(s.ahrs_node_id or None)
+        self.servo_status = ServoStatusReceiver(s.actuator_ids)
+        self._phase = 1.0  # the first command goes out at once
+        self._last_neutral = True
+        self._ahrs_tid = 0
+        self._status_tid = [0, 0, 0, 0]
+        self._commands_seen = 0
+        self._last_rudder_deg: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+        array = dsdl.data_type(ARRAY_COMMAND)
+        self._array = array
+        self._array_rx = transfer.Reassembler({(array.data_type_id, False): array.crc_seed})
+        self._array_sequence = _Sequence()
+        self.commands_sent = self.commands_held = self.commands_received = self.commands_rejected = 0
+        if role == PLANT and s.attitude:
+            _check_node_id(s.ahrs_node_id, "AHRS")
+
+    # -- out ----------------------------------------------------------------------------------------------------
+    def frames(self, msg: object) -> list[tuple[int, bytes]] | None:
+        s = self.settings
+        if self.role == CONTROLLER and s.actuators and type(msg) is RudderCmd:
+            return self._command(msg)
+        if self.role == PLANT and s.attitude and type(msg) is YawFeedback:
+            can_id, frames = ahrs_solution(s.ahrs_node_id, msg.yaw_deg, msg.yaw_rate_deg_s, self._ahrs_tid)
+            self._ahrs_tid = (self._ahrs_tid + 1) % transfer.TRANSFER_ID_MODULO
+            return [(can_id, f) for f in frames]
+        return None
+
+    def _command(self, cmd: RudderCmd) -> list[tuple[int, bytes]]:
+        neutral = not any(cmd.rudder_deg)
+        self._phase += self.settings.actuator_every
+        due = self._phase >= 1.0 - 1e-9 or (neutral and not self._last_neutral)
+        if not due:
+            self.commands_held += 1
+            return []
+        self._phase = min(self._phase - 1.0, 1.0) if self._phase >= 1.0 - 1e-9 else 0.0
+        self._last_neutral = neutral
+        self.commands_sent += 1
+        return [(self.commander.can_id, f) for f in self.commander.frames(cmd)]
+
+    def final(self, cmd: RudderCmd) -> list[tuple[int, bytes]]:
+        """The frames of ``cmd`` now, whatever the send rate (the neutral command on stop)."""
+        self._phase = 1.0
+        return self._command(cmd)
+
+    # -- in -----------------------------------------------------------------------------------------------------
+    def take(self, can_id: int, data: bytes | bytearray) -> Accepted | Rejected | None:
+        s = self.settings
+        header = transfer.Header.of(can_id)
+        if self.role == CONTROLLER:
+            if s.attitude and not header.is_service and header.data_type_id == self.attitude._type.data_type_id:
+                return self.attitude.feed(can_id, data)
+            if s.actuators:
+                self.servo_status.feed(can_id, data)
+            return None
+        if s.actuators and not header.is_service and header.data_type_id == self._array.data_type_id \
+                and header.source == s.node_id:
+            return self._array_command(can_id, data)
+        return None
+
+    def _array_command(self, can_id: int, data: bytes | bytearray) -> Accepted | Rejected | None:
+        got = self._array_rx.feed(can_id, data)
+        if got is None:
+            return None
+        if isinstance(got, transfer.Dropped):
+            self.commands_rejected += 1
+            reason = RejectReason.CRC_MISMATCH if got.fault is transfer.TransferFault.CRC_MISMATCH \
+                else RejectReason.MALFORMED
+            return Rejected(reason, can_id, f"ArrayCommand transfer: {got.fault.value}")
+        problem, lost = self._array_sequence.check(got.transfer_id)
+        if problem is not None:
+            self.commands_rejected += 1
+            return Rejected(problem, can_id, f"ArrayCommand transfer id {got.transfer_id}")
+        try:
+            commands = self._array.message.decode(got.payload)["commands"]  # type: ignore[union-attr]
+            rudders = self.commander.rudder_deg(commands)
+        except (ValueError, KeyError) as exc:
+            self.commands_rejected += 1
+            return Rejected(RejectReason.MALFORMED, can_id, f"ArrayCommand: {exc!r}")
+        if not all(math.isfinite(r) for r in rudders):
+            self.commands_rejected += 1
+            return Rejected(RejectReason.NOT_FINITE, can_id, "ArrayCommand: not finite")
+        self.commands_received += 1
+        self._last_rudder_deg = rudders
+        return Accepted(RudderCmd(rudders), lost, can_id)  # type: ignore[arg-type]
+
+    def servo_statuses(self) -> list[tuple[int, bytes]]:
+        """The plant's servos' Status frames, every ``status_every`` commands received (else none)."""
+        self._commands_seen += 1
+        if self.role != PLANT or not self.settings.actuators or self._commands_seen % self.settings.status_every:
+            return []
+        out = []
+        for k, (actuator, position) in enumerate(zip(self.settings.actuator_ids, self._last_rudder_deg,
+                                                     strict=True)):
+            can_id, frames = servo_status(self.settings.servo_node_id + k, actuator, position, self._status_tid[k])
+            self._status_tid[k] = (self._status_tid[k] + 1) % transfer.TRANSFER_ID_MODULO
+            out += [(can_id, f) for f in frames]
+        return out

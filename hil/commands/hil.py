@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from firmware_py.argtypes import choices_or_all, number
+from firmware_py.commands.controller import add_wire_arguments
 from firmware_py.control.references import REFERENCE_NAMES
 from firmware_py.wire.messages import LAW_NAMES
 from hil.commands import add_reference_source
@@ -44,6 +45,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
                    help="the flight computer requests this excitation (see duav plant --help), e.g. "
                    "chirp:amplitude_deg=5,f_start_hz=0.05,f_end_hz=5,duration_s=20; record it with --log for "
                    "duav identify")
+    add_wire_arguments(p)
     p.add_argument("--config", metavar="FILE.toml", help="the controller's configuration file (duav controller "
                    "--config; e.g. one written by duav identify --write-config); the run's law, rate, timing and the "
                    "plant's servo limits override it")
@@ -86,7 +88,8 @@ def _do_hil(args: argparse.Namespace) -> int:
                      reference_source=args.reference_source, law=law,
                      plant=args.plant, lockstep=args.lockstep, duration_s=args.duration, rate_hz=args.rate_hz,
                      faults=args.fault, log=log, sysid=args.sysid,
-                     config=Path(args.config) if args.config else None)
+                     config=Path(args.config) if args.config else None, actuators=args.actuators,
+                     attitude=args.attitude)
         print(f"duav hil: {interface}{' ' + args.channel if interface == 'socketcan' else ''}, reference "
               f"{args.reference}, law {law}, plant {args.plant}, {'lockstep' if args.lockstep else 'real time'}",
               file=sys.stderr)

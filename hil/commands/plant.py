@@ -6,7 +6,8 @@ import argparse
 
 import can.cli
 
-from firmware_py.argtypes import number
+from firmware_py.argtypes import config_key, number
+from firmware_py.commands.controller import add_wire_arguments
 from firmware_py.control.references import REFERENCE_NAMES
 from firmware_py.wire.messages import LAW_NAMES
 from hil.commands import add_reference_source
@@ -49,6 +50,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "duration: SIGNAL chirp, multisine or prbs; FIELDs amplitude_deg, f_start_hz, f_end_hz, duration_s, "
                    "start_s (defaults 5, 0.05, 5, 20, 1), e.g. chirp:amplitude_deg=5,f_start_hz=0.05,f_end_hz=5,"
                    "duration_s=20")
+    add_wire_arguments(p)
+    p.add_argument("--config", metavar="FILE.toml", help="the controller's configuration file: its [wire] and "
+                   "[dronecan] keys (node and actuator ids, command type) are the plant's too")
+    p.add_argument("--rudder-limit-deg", type=config_key("rudder_limit_deg"), metavar="DEG",
+                   help="the controller's rudder limit [deg]: a UNITLESS ArrayCommand's full deflection (default: "
+                   "the configuration's, 35)")
     p.add_argument("--verbose", action="store_true", help="debug logging")
 
 
@@ -67,7 +74,15 @@ def _do_plant(args: argparse.Namespace) -> int:
                      lockstep=args.lockstep, duration_s=args.duration, faults=fault_set,
                      setpoint_every=args.setpoint_every or (1 if args.lockstep else 2), sysid=sysid,
                      sysid_start_s=sysid_start_s, reference_source=args.reference_source)
-    node = PlantNode(open_bus(args), core)
+    from pathlib import Path
+
+    from firmware_py import config
+    from firmware_py.endpoint import dronecan_link
+
+    wire = config.build(Path(args.config) if args.config else None, actuators=args.actuators,
+                        attitude=args.attitude, rudder_limit_deg=args.rudder_limit_deg,
+                        timing="feedback" if args.lockstep else "timer")
+    node = PlantNode(open_bus(args), core, link=dronecan_link("plant", wire))
     node.install_signal_handlers()
     node.run()
     return 0
