@@ -134,25 +134,14 @@ class BusEndpoint:
             self.log.warning("closing the bus failed: %s", exc)
 
 
-def dronecan_link(role: str, settings: ControllerSettings, *, ahrs_node_id: int = 30,
-                  servo_node_id: int = 40) -> DroneCanLink | None:
-    """The DroneCAN side of a node's endpoint from the controller's ``[wire]`` and ``[dronecan]`` keys, or None
-    when both links are on the DBC. The plant plays the AHRS (``ahrs_node_id``, unless the controller names one)
-    and the four servos (``servo_node_id`` + 0..3)."""
+def dronecan_link(role: str, settings: ControllerSettings) -> DroneCanLink | None:
+    """The DroneCAN side of a node's endpoint (``firmware_py.wire.profile.link_for``), or None when both links are
+    on the DBC (the dronecan package is then never imported)."""
     if settings.actuators == "dbc" and settings.attitude == "dbc":
         return None
-    from firmware_py.wire.profile import CONTROLLER, DroneCanLink, LinkSettings
+    from firmware_py.wire.profile import link_for
 
-    link = LinkSettings(
-        actuators=settings.actuators == "dronecan", attitude=settings.attitude == "dronecan",
-        node_id=settings.node_id,
-        ahrs_node_id=settings.ahrs_node_id if role == CONTROLLER else (settings.ahrs_node_id or ahrs_node_id),
-        actuator_ids=settings.actuator_ids, command_type=settings.command_type,
-        full_deflection_deg=settings.rudder_limit_deg,
-        actuator_every=1.0 if settings.timing == "feedback" else min(1.0, settings.actuator_rate_hz
-                                                                       / settings.rate_hz),
-        servo_node_id=servo_node_id)
-    return DroneCanLink(role, link)
+    return link_for(role, settings)
 
 
 def install_stop_handlers(stop: Callable[[signal.Signals], None]) -> None:

@@ -66,9 +66,12 @@ class BusReport:
         return "\n".join(lines)
 
 
-def score(frames: Iterable[can.Message], rate_hz: float = 1000.0) -> BusReport:
+def score(frames: Iterable[can.Message], rate_hz: float = 1000.0, full_deflection_deg: float = 35.0) -> BusReport:
+    """The run's figures; 29-bit frames are read as the DroneCAN profile (``DroneCanObserver``: an ArrayCommand is
+    the RUDDER_CMD, an ahrs.Solution the YAW_FEEDBACK; ``full_deflection_deg`` scales UNITLESS commands)."""
     rep = BusReport()
     dec = Decoder()
+    observer = None
     counts: collections.Counter[str] = collections.Counter()
     first_ts: dict[str, float] = {}
     last_ts: dict[str, float] = {}
@@ -81,12 +84,26 @@ def score(frames: Iterable[can.Message], rate_hz: float = 1000.0) -> BusReport:
     for fr in frames:
         t_begin = fr.timestamp if t_begin is None else t_begin
         t_end = fr.timestamp
-        res = dec.decode_can(fr)
-        if not isinstance(res, Accepted):
-            counts["rejected"] += 1
-            continue
+        if fr.is_extended_id and not fr.is_error_frame and not fr.is_remote_frame:
+            if observer is None:
+                from firmware_py.wire.profile import DroneCanObserver
+
+                observer = DroneCanObserver(full_deflection_deg)
+            kind, got = observer.take(fr.arbitration_id, fr.data)
+            if got is None:
+                continue  # a transfer under way, or a DroneCAN type the score does not read
+            if not isinstance(got, Accepted):
+                dec.rejections[got.reason] += 1
+                counts["rejected"] += 1
+                continue
+            res, name = got, kind
+        else:
+            res = dec.decode_can(fr)
+            if not isinstance(res, Accepted):
+                counts["rejected"] += 1
+                continue
+            name = spec_of(res.message).name
         msg = res.message
-        name = spec_of(msg).name
         counts[name] += 1
         first_ts.setdefault(name, fr.timestamp)
         last_ts[name] = fr.timestamp
@@ -142,11 +159,11 @@ def score(frames: Iterable[can.Message], rate_hz: float = 1000.0) -> BusReport:
     return rep
 
 
-def score_log(path: Path, rate_hz: float = 1000.0) -> BusReport:
+def score_log(path: Path, rate_hz: float = 1000.0, full_deflection_deg: float = 35.0) -> BusReport:
     """Score a recorded run (candump ``.log``, ``.asc``, ``.blf``, ...); unreadable lines are skipped and reported,
     a log with no readable frame at all is a ``ValueError`` naming the file and its first unreadable line."""
     log = CanLog(Path(path))
-    report = score(log, rate_hz)
+    report = score(log, rate_hz, full_deflection_deg)
     if (empty := log.nothing_read()) is not None:
         raise ValueError(empty)
     report.unreadable = log.problems()

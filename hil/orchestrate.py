@@ -249,7 +249,7 @@ class HilResult:
 def run_hil(run: HilRun) -> HilResult:
     recording = Path(tempfile.mkdtemp(prefix="duav-hil-")) / "run.log"
     (run_socketcan if run.interface == "socketcan" else run_virtual)(run, recording)
-    result = HilResult(score_log(recording, run.rate_hz), recording)
+    result = HilResult(score_log(recording, run.rate_hz, controller_settings(run).rudder_limit_deg), recording)
     if run.log is not None:
         try:
             write_log(recording, run.log)

@@ -31,6 +31,7 @@ from firmware_py.control.limits import RudderLimits, limit_rudder
 from firmware_py.control.quantise import quantise
 from firmware_py.control.references import REFERENCE_SOURCES, ReferenceSpec, evaluate, get_reference
 from firmware_py.wire import dbc
+from firmware_py.wire.messages import FeedbackStatus, RudderCmd, YawFeedback
 from hil import metrics as metrics_mod
 from hil.faults import Faults
 from hil.plant import N_RUDDERS, FloatVehicle, PlantParams, YawPlant, imu_noise, wire_feedback
@@ -145,6 +146,50 @@ def _loop(ctrl: ControlLaw, plant: YawPlant | FloatVehicle, limits: RudderLimits
     return y_meas, r_meas, y_true, u_hist, sat_hist
 
 
+class DroneCanWire:
+    """A ``FloatVehicle`` seen through the DroneCAN profile's links, frame by frame, by the nodes' own codec
+    (``firmware_py.wire.profile``): the plant applies the command an ArrayCommand carries (float16), the law gets
+    the yaw and rate an ahrs.Solution carries (float16 quaternion and rate); what the profile does not cover stays
+    as the DBC wire has it. ``duav sim --wire`` with a DroneCAN profile equals its lockstep HIL run."""
+
+    def __init__(self, vehicle: FloatVehicle, settings: ControllerSettings) -> None:
+        from firmware_py.wire.profile import CONTROLLER, PLANT, link_for
+
+        # lockstep: every step's command goes out; the full deflection of a UNITLESS command is the HIL
+        # controller's limit (the plant's servo limit within the RUDDER_CMD range: hil.orchestrate)
+        feedback = replace(settings, timing="feedback", rudder_limit_deg=min(
+            settings.rudder_limit_deg, dbc.signal_range(*RUDDER_SIGNAL)[1]))
+        self.vehicle = vehicle
+        self._controller, self._plant = link_for(CONTROLLER, feedback), link_for(PLANT, feedback)
+        self._actuators, self._attitude = settings.actuators == "dronecan", settings.attitude == "dronecan"
+        self.measurement = self._feedback(vehicle.measurement)
+
+    @property
+    def yaw_deg(self) -> float:
+        return self.vehicle.yaw_deg
+
+    def _across(self, frames: list[tuple[int, bytes]] | None, to: object) -> object:
+        got = None
+        for can_id, data in frames or ():
+            got = to.take(can_id, data)  # type: ignore[attr-defined]
+        if got is None or not hasattr(got, "message"):
+            raise RuntimeError(f"the DroneCAN link refused its own transfer: {got!r}")
+        return got.message
+
+    def _feedback(self, m: tuple[float, float]) -> tuple[float, float]:
+        if not self._attitude:
+            return m
+        fb = self._across(self._plant.frames(YawFeedback(m[0], m[1], FeedbackStatus(3))), self._controller)
+        return fb.yaw_deg, fb.yaw_rate_deg_s  # type: ignore[attr-defined]
+
+    def step_alike(self, rudder_cmd_deg: float) -> tuple[float, float]:
+        u = rudder_cmd_deg
+        if self._actuators:
+            u = self._across(self._controller.frames(RudderCmd((u, u, u, u))), self._plant).rudder_deg[0]  # type: ignore
+        self.measurement = self._feedback(self.vehicle.step_alike(u))
+        return self.measurement
+
+
 def closed_loop(
     law: str,
     specs: Sequence[ReferenceSpec],
@@ -176,7 +221,8 @@ def closed_loop(
     limits = settings.rudder_limits()
     if wire:
         limits = wire_limits(limits)
-        params = wire_feedback(params)
+        if settings.attitude != "dronecan":  # DroneCAN's feedback is float16, not the YAW_FEEDBACK grid (DroneCanWire)
+            params = wire_feedback(params)
     t = np.arange(N) * dt_s
     evaluated = {spec: evaluate(spec, t) for spec in dict.fromkeys(specs)}  # each reference once (a Monte Carlo batch
     exact = tuple(np.stack(x, axis=1) for x in zip(*(evaluated[s] for s in specs), strict=True))  # repeats its own)
@@ -196,7 +242,10 @@ def closed_loop(
     excite = None if excitation_deg is None else np.broadcast_to(
         np.asarray(excitation_deg, dtype=float).reshape(N, -1), (N, B))
     with np.errstate(all="ignore"):
-        if on_floats(B, faults) if floats is None else floats:
+        dronecan = wire and "dronecan" in (settings.actuators, settings.attitude)
+        if dronecan and (floats is False or faults.stuck_rudder is not None):
+            raise ValueError("the DroneCAN wire runs each vehicle on floats (no stuck rudder)")
+        if dronecan or (on_floats(B, faults) if floats is None else floats):
             scales = np.broadcast_arrays(faults.k_scale, faults.q_scale, faults.p_scale, np.zeros(B))[:3]
             noise = imu_noise(params, N + 1, B)
             runs = []
@@ -208,7 +257,8 @@ def closed_loop(
                 def part(k: int, b: int = b) -> None:
                     if progress is not None:
                         progress((b * N + k) / (B * N))
-                runs.append(_loop(make_law([specs[b]]), vehicle, limits, tuple(x[:, b].tolist() for x in ref), 0.0,
+                seen = DroneCanWire(vehicle, settings) if dronecan else vehicle
+                runs.append(_loop(make_law([specs[b]]), seen, limits, tuple(x[:, b].tolist() for x in ref), 0.0,
                                   False, dt_s, part, None if excite is None else excite[:, b].tolist(), t_ref))
             histories = [np.stack([np.fromiter(run[i], kind, N) for run in runs], axis=1)
                          for i, kind in enumerate(kinds)]

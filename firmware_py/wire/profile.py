@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from firmware_py.wire import dbc, dsdl, transfer
 from firmware_py.wire.codec import MAX_DELTA_COUNTER, Accepted, Rejected, RejectReason
@@ -392,3 +393,59 @@ class DroneCanLink:
             self._status_tid[k] = (self._status_tid[k] + 1) % transfer.TRANSFER_ID_MODULO
             out += [(can_id, f) for f in frames]
         return out
+
+
+def link_for(role: str, settings: Any, *, ahrs_node_id: int = 30, servo_node_id: int = 40) -> DroneCanLink:
+    """A node's DroneCAN link from the controller's ``[wire]`` and ``[dronecan]`` keys (a ``ControllerSettings``).
+    The plant plays the AHRS (``ahrs_node_id``, unless the controller names one) and the four servos
+    (``servo_node_id`` + 0..3); UNITLESS full deflection is the controller's ``rudder_limit_deg``; the actuator
+    rate applies in timer timing (every step answers in feedback timing)."""
+    every = 1.0 if settings.timing == "feedback" else min(1.0, settings.actuator_rate_hz / settings.rate_hz)
+    return DroneCanLink(role, LinkSettings(
+        actuators=settings.actuators == "dronecan", attitude=settings.attitude == "dronecan",
+        node_id=settings.node_id,
+        ahrs_node_id=settings.ahrs_node_id if role == CONTROLLER else (settings.ahrs_node_id or ahrs_node_id),
+        actuator_ids=settings.actuator_ids, command_type=settings.command_type,
+        full_deflection_deg=settings.rudder_limit_deg, actuator_every=every, servo_node_id=servo_node_id))
+
+
+class DroneCanObserver:
+    """Reads the DroneCAN profile's frames in a recording (``duav metrics``, ``duav decode``): every ArrayCommand
+    as the ``RudderCmd`` it carries (its commands in array order; UNITLESS scaled by ``full_deflection_deg``),
+    every ahrs.Solution as ``YawFeedback``, with the receivers' checks; ``take`` returns (DSDL short name or
+    '', the result or None while a transfer is under way)."""
+
+    def __init__(self, full_deflection_deg: float = 35.0) -> None:
+        self.full_deflection_deg = full_deflection_deg
+        types = dsdl.profile()
+        self._names = {(t.data_type_id, t.is_service): name.rpartition(".")[2] for name, t in types.items()}
+        self._rx = transfer.Reassembler({(t.data_type_id, t.is_service): t.crc_seed for t in types.values()})
+        self._attitude: dict[int, AttitudeReceiver] = {}
+        self._array = types[ARRAY_COMMAND]
+        self._solution = types[AHRS_SOLUTION]
+
+    def take(self, can_id: int, data: bytes | bytearray) -> tuple[str, Accepted | Rejected | None]:
+        header = transfer.Header.of(can_id)
+        name = self._names.get((header.data_type_id, header.is_service), "")
+        if not header.is_service and header.data_type_id == self._solution.data_type_id and header.source:
+            rx = self._attitude.setdefault(header.source, AttitudeReceiver(header.source))
+            return name, rx.feed(can_id, data)
+        got = self._rx.feed(can_id, data)
+        if got is None:
+            return name, None
+        if isinstance(got, transfer.Dropped):
+            reason = RejectReason.CRC_MISMATCH if got.fault is transfer.TransferFault.CRC_MISMATCH \
+                else RejectReason.MALFORMED
+            return name, Rejected(reason, can_id, f"DroneCAN transfer: {got.fault.value}")
+        if header.is_service or header.data_type_id != self._array.data_type_id:
+            return name, None
+        try:
+            commands = self._array.message.decode(got.payload)["commands"]  # type: ignore[union-attr]
+        except ValueError as exc:
+            return name, Rejected(RejectReason.MALFORMED, can_id, str(exc))
+        unitless = COMMAND_TYPES["unitless"]
+        rudders = tuple(c["command_value"] * (self.full_deflection_deg if c["command_type"] == unitless
+                                              else 180.0 / math.pi) for c in commands[:4])
+        if len(rudders) != 4:
+            return name, Rejected(RejectReason.MALFORMED, can_id, f"ArrayCommand of {len(rudders)} commands")
+        return name, Accepted(RudderCmd(rudders), 0, can_id)  # type: ignore[arg-type]

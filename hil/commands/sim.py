@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from firmware_py.argtypes import choices_or_all, number
+from firmware_py.commands.controller import add_wire_arguments
 from firmware_py.control.references import REFERENCE_NAMES
 from firmware_py.wire.messages import LAW_NAMES
 from hil.commands import add_reference_source
@@ -41,6 +42,7 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--wire", action="store_true",
                    help="apply the CAN resolutions exactly as the codec does (what a lockstep HIL run sees)")
     add_reference_source(p)
+    add_wire_arguments(p)
     p.add_argument("--bound", action="store_true",
                    help="also each run's RMSE as a multiple of the bound at its own control TV (duav bound; a QP per "
                    "run, about a second each)")
@@ -63,12 +65,16 @@ def _do_sim(args: argparse.Namespace) -> int:
     overrides = {"k_sigma": tde_gains.k_sigma, "k_dot": smc_gains.k_dot}
     if args.tde_filter is not None:
         overrides["tde_filter_s"] = args.tde_filter
+    for link in ("actuators", "attitude"):  # the DroneCAN profile's float16 (with --wire)
+        if getattr(args, link) is not None:
+            overrides[link] = getattr(args, link)
     settings = sim_settings(params, **overrides)
     result = report.sweep(args.law, args.reference, params, settings, duration_s=args.duration, wire=args.wire,
                           dt_s=1 / args.rate_hz, progress=None if args.json else sys.stderr,
                           reference_source=args.reference_source)
     described = {"plant": args.plant, "lag": params.lag_placement, "lag_time_constant_s": params.lag_time_constant_s,
                  "tde_filter_s": settings.tde_filter_s, "gain_units": args.gain_units, "wire": args.wire,
+                 "actuators": settings.actuators, "attitude": settings.attitude,
                  "dt_s": 1 / args.rate_hz, "reference_source": args.reference_source}
     against = report.bounds(result.records, params) if args.bound else None
     if args.json:
