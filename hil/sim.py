@@ -163,6 +163,7 @@ class DroneCanWire:
         self._controller, self._plant = link_for(CONTROLLER, feedback), link_for(PLANT, feedback)
         self._actuators, self._attitude = settings.actuators == "dronecan", settings.attitude == "dronecan"
         self.measurement = self._feedback(vehicle.measurement)
+        self.wire_commands: list[float] = []  # the command as each ArrayCommand carried it (what a recording holds)
 
     @property
     def yaw_deg(self) -> float:
@@ -186,6 +187,7 @@ class DroneCanWire:
         u = rudder_cmd_deg
         if self._actuators:
             u = self._across(self._controller.frames(RudderCmd((u, u, u, u))), self._plant).rudder_deg[0]  # type: ignore
+        self.wire_commands.append(u)
         self.measurement = self._feedback(self.vehicle.step_alike(u))
         return self.measurement
 
@@ -260,6 +262,8 @@ def closed_loop(
                 seen = DroneCanWire(vehicle, settings) if dronecan else vehicle
                 runs.append(_loop(make_law([specs[b]]), seen, limits, tuple(x[:, b].tolist() for x in ref), 0.0,
                                   False, dt_s, part, None if excite is None else excite[:, b].tolist(), t_ref))
+                if isinstance(seen, DroneCanWire):  # the command sent: what crossed the bus (float16)
+                    runs[-1] = (*runs[-1][:3], seen.wire_commands, runs[-1][4])
             histories = [np.stack([np.fromiter(run[i], kind, N) for run in runs], axis=1)
                          for i, kind in enumerate(kinds)]
         else:
