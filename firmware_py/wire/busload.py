@@ -21,16 +21,18 @@ from __future__ import annotations
 from firmware_py.wire import dbc
 
 STANDARD_ID_STUFFABLE_OVERHEAD_BITS = 34
+EXTENDED_ID_STUFFABLE_OVERHEAD_BITS = 54  # 29-bit id: + SRR, IDE and 18 id bits, r1 for IDE's old place
 FIXED_TAIL_BITS = 13  # CRC delim + ACK slot + ACK delim + EOF(7) + IFS(3)
 DEFAULT_BITRATE_BPS = int(dbc.database().dbc.attributes["Baudrate"].value)  # type: ignore[union-attr]
 LOAD_GOAL = 0.40
 
 
-def frame_bits_worst_case(dlc: int, stuffing: bool = True) -> int:
-    """Bits on the wire of one 11-bit data frame with ``dlc`` bytes, incl. 3-bit IFS."""
+def frame_bits_worst_case(dlc: int, stuffing: bool = True, extended: bool = False) -> int:
+    """Bits on the wire of one 11-bit (``extended``: 29-bit) data frame with ``dlc`` bytes, incl. 3-bit IFS."""
     if not 0 <= dlc <= 8:
         raise ValueError(f"classical CAN DLC is 0..8, got {dlc}")
-    stuffable = STANDARD_ID_STUFFABLE_OVERHEAD_BITS + 8 * dlc
+    overhead = EXTENDED_ID_STUFFABLE_OVERHEAD_BITS if extended else STANDARD_ID_STUFFABLE_OVERHEAD_BITS
+    stuffable = overhead + 8 * dlc
     stuff = (stuffable - 1) // 4 if stuffing else 0
     return stuffable + FIXED_TAIL_BITS + stuff
 
@@ -93,3 +95,55 @@ def format_table(rates: dict[str, float], bitrate_bps: float = DEFAULT_BITRATE_B
     rows.append(f"{'total':<14}{sum(rates.values()):>9g}{'':>6}{100 * worst:>9.2f}{100 * best:>12.2f}")
     rows.append(f"bitrate {bitrate_bps:g} bit/s; worst case {verdict}")
     return "\n".join(rows)
+
+
+# --- the DroneCAN profile: 29-bit frames, multi-frame transfers ------------------------------------------------
+
+
+def transfer_bits(frame_lengths: list[int], stuffing: bool = True) -> int:
+    """Bits on the wire of one DroneCAN transfer whose frames carry ``frame_lengths`` bytes (tail bytes included)."""
+    return sum(frame_bits_worst_case(n, stuffing, extended=True) for n in frame_lengths)
+
+
+def dronecan_transfers() -> dict[str, list[int]]:
+    """The frame lengths of each DroneCAN transfer of the profile, as the nodes send it (from the DSDL codec and the
+    transport: an ArrayCommand of four, a yaw-only Solution without covariances, one servo's Status)."""
+    from firmware_py.wire import profile
+    from firmware_py.wire.messages import RudderCmd
+
+    array = profile.ActuatorCommander(10).frames(RudderCmd((0.0, 0.0, 0.0, 0.0)))
+    _, solution = profile.ahrs_solution(30, 0.0, 0.0, 0)
+    _, status = profile.servo_status(40, 1, 0.0, 0)
+    return {"ArrayCommand": [len(f) for f in array], "ahrs.Solution": [len(f) for f in solution],
+            "actuator.Status": [len(f) for f in status]}
+
+
+def dronecan_table(dbc_rates: dict[str, float], transfers_per_s: dict[str, float],
+                   bitrate_bps: float = DEFAULT_BITRATE_BPS, goal: float = 0.5) -> str:
+    """Text table of a bus shared by the DBC's frames (the flight computer's link) and the DroneCAN transfers."""
+    shapes = dronecan_transfers()
+    rows = [f"{'message':<16}{'rate Hz':>9}{'frames':>7}{'bits':>6}{'load %':>9}{'no-stuff %':>12}"]
+    worst = best = 0.0
+    for name, rate in dbc_rates.items():
+        dlc = dbc.message(name).length
+        w, b = rate * frame_bits_worst_case(dlc) / bitrate_bps, rate * frame_bits_worst_case(dlc, False) / bitrate_bps
+        worst, best = worst + w, best + b
+        rows.append(f"{name:<16}{rate:>9g}{1:>7}{frame_bits_worst_case(dlc):>6}{100 * w:>9.2f}{100 * b:>12.2f}")
+    for name, rate in transfers_per_s.items():
+        lengths = shapes[name]
+        bits = transfer_bits(lengths)
+        w, b = rate * bits / bitrate_bps, rate * transfer_bits(lengths, False) / bitrate_bps
+        worst, best = worst + w, best + b
+        rows.append(f"{name:<16}{rate:>9g}{len(lengths):>7}{bits:>6}{100 * w:>9.2f}{100 * b:>12.2f}")
+    verdict = "OK" if worst <= goal else f"ABOVE the {goal:.0%} goal"
+    rows.append(f"{'total':<16}{'':>9}{'':>7}{'':>6}{100 * worst:>9.2f}{100 * best:>12.2f}")
+    rows.append(f"bitrate {bitrate_bps:g} bit/s; worst case {verdict}")
+    return "\n".join(rows)
+
+
+def dronecan_load(dbc_rates: dict[str, float], transfers_per_s: dict[str, float],
+                  bitrate_bps: float = DEFAULT_BITRATE_BPS, stuffing: bool = True) -> float:
+    """The bus load of ``dronecan_table``."""
+    shapes = dronecan_transfers()
+    bits = sum(rate * transfer_bits(shapes[name], stuffing) for name, rate in transfers_per_s.items())
+    return bus_load(dbc_rates, bitrate_bps, stuffing) + bits / bitrate_bps

@@ -298,7 +298,7 @@ class DroneCanLink:
         self.commander = ActuatorCommander(controller_id, s.actuator_ids, s.command_type, s.full_deflection_deg)
         self.attitude = AttitudeReceiver(s.ahrs_node_id or None)
         self.servo_status = ServoStatusReceiver(s.actuator_ids)
-        self._phase = 1.0  # the first command goes out at once
+        self._phase = 1.0 - s.actuator_every  # the first command goes out at once
         self._last_neutral = True
         self._ahrs_tid = 0
         self._status_tid = [0, 0, 0, 0]

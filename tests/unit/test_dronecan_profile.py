@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from firmware_py.wire import dsdl, profile, transfer
 from firmware_py.wire.codec import Accepted, Rejected, RejectReason
-from firmware_py.wire.messages import RudderCmd
+from firmware_py.wire.messages import RudderCmd, YawFeedback
 
 RUDDER = st.floats(-35.0, 35.0)
 
@@ -149,3 +149,51 @@ def test_the_codec_is_generated_from_the_dsdl_not_the_package_objects() -> None:
     # the generated source names no dronecan object: the package is read at start-up, then out of the path
     source = dsdl.data_type(profile.AHRS_SOLUTION).message.source  # type: ignore[union-attr]
     assert "dronecan" not in source and "def encode" in source and "def decode" in source
+
+
+# --- a node's link: the actuator send rate, neutral at once; the bus load of the profile -----------------
+
+
+def _controller_link(every: float) -> profile.DroneCanLink:
+    return profile.DroneCanLink(profile.CONTROLLER, profile.LinkSettings(actuators=True, attitude=True,
+                                                                         actuator_every=every))
+
+
+def test_the_array_command_goes_out_at_its_own_rate_and_neutral_at_once() -> None:
+    link = _controller_link(0.4)  # 400 Hz of a 1 kHz task
+    sent = [bool(link.frames(RudderCmd((1.0, 1.0, 1.0, 1.0)))) for _ in range(10)]
+    assert sent == [True, False, False, True, False, True, False, False, True, False]  # the first at once, 4 in 10
+    assert link.frames(RudderCmd((2.0, 2.0, 2.0, 2.0)))  # due
+    assert link.frames(RudderCmd((0.0, 0.0, 0.0, 0.0)))  # not due, but neutral after a non-neutral command: now
+    assert not link.frames(RudderCmd((0.0, 0.0, 0.0, 0.0)))  # and then at the rate again
+    assert link.commands_sent == 6 and link.commands_held == 7
+    assert link.frames(YawFeedback(0.0, 0.0, profile._VALID)) is None  # the controller's side sends no feedback
+
+
+def test_the_plant_link_reads_the_controller_link() -> None:
+    ctrl = _controller_link(1.0)
+    plant = profile.DroneCanLink(profile.PLANT, profile.LinkSettings(actuators=True, attitude=True, ahrs_node_id=30,
+                                                                     status_every=2))
+    got = [plant.take(can_id, data) for can_id, data in ctrl.frames(RudderCmd((3.5, -3.5, 10.0, 0.0)))]
+    assert isinstance(got[-1], Accepted)
+    assert got[-1].message.rudder_deg == pytest.approx((3.5, -3.5, 10.0, 0.0), abs=35 * 2 ** -11)
+    fb = [ctrl.take(can_id, data) for can_id, data in plant.frames(YawFeedback(12.0, -3.0, profile._VALID))]
+    assert isinstance(fb[-1], Accepted) and fb[-1].message.yaw_deg == pytest.approx(12.0, abs=0.01)
+    assert plant.servo_statuses() == [] and len(plant.servo_statuses()) == 8  # 4 servos x 2 frames, every 2nd
+    with pytest.raises(ValueError, match="AHRS node id"):
+        profile.DroneCanLink(profile.PLANT, profile.LinkSettings(attitude=True, ahrs_node_id=0))
+
+
+def test_the_dronecan_profile_fits_half_the_bus_at_its_default_rates() -> None:
+    from firmware_py.config import ControllerSettings
+    from firmware_py.wire import busload
+
+    shapes = busload.dronecan_transfers()
+    assert shapes == {"ArrayCommand": [8, 8, 5], "ahrs.Solution": [8, 8, 8, 8, 4], "actuator.Status": [8, 4]}
+    assert busload.transfer_bits([8, 8, 5], stuffing=False) == 369 and busload.transfer_bits([8, 8, 5]) == 450
+    rates = busload.nominal_rates()
+    del rates["RUDDER_CMD"], rates["YAW_FEEDBACK"]
+    default = {"ArrayCommand": ControllerSettings().actuator_rate_hz, "actuator.Status": 40.0, "ahrs.Solution": 200.0}
+    assert busload.dronecan_load(rates, default) <= 0.50
+    at_1khz = {**default, "ArrayCommand": 1000.0, "ahrs.Solution": 1000.0}
+    assert busload.dronecan_load(rates, at_1khz) > 1.0  # why the profile has its own rates
