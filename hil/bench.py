@@ -223,6 +223,55 @@ def law_cost(ticks: int = 20000, laws: tuple[str, str] = ("tde-ismc-smooth", "td
             "tick_us": {laws[0]: a, laws[1]: b}, "ratio_p50": b["p50"] / a["p50"], "ratio_p99": b["p99"] / a["p99"]}
 
 
+def profile_cost(ticks: int = 20000, progress: Callable[[float], None] | None = None) -> dict[str, object]:
+    """The tick on the DroneCAN profile (ArrayCommand every tick, ahrs.Solution feedback: 5 frames in, 3 out)
+    against the tick on the DBC profile, two controllers alternating in one loop, each fed the same yaw on its own
+    wire (the AHRS frames made by the plant's own DroneCAN link): p50 and p99 of each, their ratios."""
+    from firmware_py.wire.profile import PLANT, link_for
+
+    base = {"rudder_limit_deg": 40.95, "rudder_rate_limit_deg_s": 1e4}
+    dronecan = {"actuators": "dronecan", "attitude": "dronecan", "actuator_rate_hz": 1000.0}
+    settings = [config.build(**base), config.build(**base, **dronecan)]
+    nodes = [ControllerNode(can.Bus(interface="virtual", channel=f"bench-profile-{i}"), s)
+             for i, s in enumerate(settings)]
+    plants = [can.Bus(interface="virtual", channel=f"bench-profile-{i}") for i in range(2)]
+    encoders = [Encoder(), Encoder()]
+    ahrs = link_for(PLANT, settings[1])
+    for bus, e in zip(plants, encoders, strict=True):
+        bus.send(e.encode_can(CtrlCmd(ModeReq.TRACK, Law.TDE_ISMC_SMOOTH, Reference.SETPOINT)))
+    cost_us: list[list[float]] = [[], []]
+    t = time.monotonic()
+    every = max(1, ticks // 20)
+    for k in range(ticks):
+        yaw = 10.0 * np.sin(k * 1e-3)
+        fb = YawFeedback(round(0.9 * yaw, 4), 0.0, VALID)
+        for bus, e in zip(plants, encoders, strict=True):
+            bus.send(e.encode_can(YawSetpoint(round(yaw, 3), 0.0, 0.0)))
+        plants[0].send(encoders[0].encode_can(fb))
+        for can_id, data in ahrs.frames(fb) or ():
+            plants[1].send(can.Message(arbitration_id=can_id, data=data, is_extended_id=True))
+        t += nodes[0].settings.period_s
+        for i in ((0, 1) if k % 2 == 0 else (1, 0)):
+            c0 = time.thread_time()
+            nodes[i].drain(t)
+            nodes[i].step(t)
+            cost_us[i].append((time.thread_time() - c0) * 1e6)
+        for bus in plants:
+            while bus.recv(timeout=0.0) is not None:
+                pass
+        if progress is not None and k % every == 0:
+            progress(k / ticks)
+    if progress is not None:
+        progress(1.0)
+    for b in (*plants, *(n.endpoint.bus for n in nodes)):
+        b.shutdown()
+    a, b = _p(cost_us[0][WARM_UP:]), _p(cost_us[1][WARM_UP:])
+    return {"ticks": ticks, "states": [n.core.state.name for n in nodes], "tick_us": {"dbc": a, "dronecan": b},
+            "ratio_p50": b["p50"] / a["p50"], "ratio_p99": b["p99"] / a["p99"],
+            "array_commands_sent": nodes[1].endpoint.link.commands_sent,  # type: ignore[union-attr]
+            "solutions_accepted": nodes[1].endpoint.link.attitude.transfers}  # type: ignore[union-attr]
+
+
 def realtime(seconds: float, settings: config.ControllerSettings | None = None) -> dict[str, object]:
     """The task on its own deadlines for ``seconds``: ticks, overruns, lateness (the node's own summary)."""
     settings = settings or config.build()
@@ -240,6 +289,7 @@ def run(ticks: int, realtime_s: float, rate_hz: float = 1000.0, progress: Callab
     out = tick_cost(ticks, progress=progress)
     out["sysid"] = sysid_cost(ticks)
     out["laws"] = law_cost(ticks)
+    out["profile"] = profile_cost(ticks)
     out["realtime"] = realtime(realtime_s, replace(settings, rate_hz=rate_hz)) if realtime_s > 0 else None
     return out
 

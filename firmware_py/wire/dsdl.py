@@ -246,7 +246,7 @@ class _Emitter:
         if t.kind == dsdl.PrimitiveType.KIND_BOOLEAN:
             return f"bool({r})"
         if t.kind == dsdl.PrimitiveType.KIND_FLOAT:
-            return f"{ {16: 'f16_value', 32: '_f32_value', 64: '_f64_value'}[b] }({r})"
+            return f"{ {16: '_f16_of', 32: '_f32_of', 64: '_f64_of'}[b] }(_u{b}({r}))[0]"  # struct: the bits as IEEE
         if t.kind == dsdl.PrimitiveType.KIND_SIGNED_INT:
             return f"{r} - {1 << b} if {r} >> {b - 1} else {r}"
         return r
@@ -304,7 +304,9 @@ class _Emitter:
 
 
 _NAMESPACE = {"f16_bits": f16_bits, "f16_value": f16_value, "_f32_bits": _f32_bits, "_f32_value": _f32_value,
-              "_f64_bits": _f64_bits, "_f64_value": _f64_value, "math": math}
+              "_f64_bits": _f64_bits, "_f64_value": _f64_value, "math": math,
+              "_f16_of": _E16.unpack, "_u16": _U16.pack, "_f32_of": _F32.unpack, "_u32": _U32.pack,
+              "_f64_of": _F64.unpack, "_u64": _U64.pack}
 
 
 def _compile(fields: list[Any], union: bool, name: str) -> tuple[Callable[[dict[str, Any]], bytes],

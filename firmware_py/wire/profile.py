@@ -146,10 +146,10 @@ class AttitudeReceiver:
         return Rejected(reason, can_id, detail)
 
     def feed(self, can_id: int, data: bytes | bytearray) -> Accepted | Rejected | None:
-        header = transfer.Header.of(can_id)
-        if header.is_service or header.data_type_id != self._type.data_type_id or header.source == 0:
+        source = can_id & 0x7F  # (the identifier's fields by mask: this runs for every frame of the feedback)
+        if can_id & 0x80 or (can_id >> 8) & 0xFFFF != self._type.data_type_id or source == 0:
             return None
-        if self.ahrs_node_id is not None and header.source != self.ahrs_node_id:
+        if self.ahrs_node_id is not None and source != self.ahrs_node_id:
             return None
         got = self._rx.feed(can_id, data)
         if got is None:
@@ -158,7 +158,7 @@ class AttitudeReceiver:
             reason = RejectReason.CRC_MISMATCH if got.fault is transfer.TransferFault.CRC_MISMATCH \
                 else RejectReason.MALFORMED
             return self._refuse(reason, can_id, f"ahrs.Solution transfer: {got.fault.value}")
-        sequence = self._sequences.setdefault(header.source, _Sequence())
+        sequence = self._sequences.get(source) or self._sequences.setdefault(source, _Sequence())
         problem, lost = sequence.check(got.transfer_id)
         if problem is not None:
             return self._refuse(problem, can_id, f"ahrs.Solution transfer id {got.transfer_id}")
@@ -306,6 +306,7 @@ class DroneCanLink:
         self._last_rudder_deg: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
         array = dsdl.data_type(ARRAY_COMMAND)
         self._array = array
+        self._solution_id = dsdl.data_type(AHRS_SOLUTION).data_type_id
         self._array_rx = transfer.Reassembler({(array.data_type_id, False): array.crc_seed})
         self._array_sequence = _Sequence()
         self.commands_sent = self.commands_held = self.commands_received = self.commands_rejected = 0
@@ -343,15 +344,14 @@ class DroneCanLink:
     # -- in -----------------------------------------------------------------------------------------------------
     def take(self, can_id: int, data: bytes | bytearray) -> Accepted | Rejected | None:
         s = self.settings
-        header = transfer.Header.of(can_id)
+        message_type = -1 if can_id & 0x80 else (can_id >> 8) & 0xFFFF  # a service: no message type
         if self.role == CONTROLLER:
-            if s.attitude and not header.is_service and header.data_type_id == self.attitude._type.data_type_id:
+            if s.attitude and message_type == self._solution_id:
                 return self.attitude.feed(can_id, data)
             if s.actuators:
                 self.servo_status.feed(can_id, data)
             return None
-        if s.actuators and not header.is_service and header.data_type_id == self._array.data_type_id \
-                and header.source == s.node_id:
+        if s.actuators and message_type == self._array.data_type_id and can_id & 0x7F == s.node_id:
             return self._array_command(can_id, data)
         return None
 

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import binascii
 from collections.abc import Mapping
-from dataclasses import dataclass
 from enum import Enum
+from typing import NamedTuple
 
 FRAME_PAYLOAD = 7  # classic CAN: 8 data bytes, one of them the tail byte
 TRANSFER_ID_MODULO = 32
@@ -38,8 +38,7 @@ def service_id(priority: int, data_type_id: int, request: bool, dest: int, sourc
             | 0x80 | (source & 0x7F))
 
 
-@dataclass(frozen=True)
-class Header:
+class Header(NamedTuple):  # built once per transfer received: a tuple, made in C
     """What a 29-bit identifier says (``dest`` and ``request``: services only)."""
 
     priority: int
@@ -93,8 +92,7 @@ class TransferFault(Enum):
     UNKNOWN_TYPE = "UNKNOWN_TYPE"  # a multi-frame transfer of a type whose signature is not known: unverifiable
 
 
-@dataclass(frozen=True)
-class Transfer:
+class Transfer(NamedTuple):
     """One complete transfer: its identifier, what it says, its transfer id and payload (CRC removed)."""
 
     can_id: int
@@ -104,8 +102,7 @@ class Transfer:
     frames: int
 
 
-@dataclass(frozen=True)
-class Dropped:
+class Dropped(NamedTuple):
     """A frame (or the transfer it ended) the receiver refused."""
 
     can_id: int
