@@ -107,6 +107,10 @@ class BusEndpoint:
                     for can_id, data in frames:
                         self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=True),
                                       timeout=timeout_s)
+                if link is not None and (extra := link.after(msg)):  # NodeStatus, service responses
+                    for can_id, data in extra:
+                        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=True),
+                                      timeout=timeout_s)
             except (can.CanError, OSError) as exc:
                 failed = [*failed, msg]
                 self._send_warning.warning("send of %s failed: %s", type(msg).__name__, exc)

@@ -31,7 +31,7 @@ from typing import Any
 
 from firmware_py.wire import dbc, dsdl, transfer
 from firmware_py.wire.codec import MAX_DELTA_COUNTER, Accepted, Rejected, RejectReason
-from firmware_py.wire.messages import FeedbackStatus, RudderCmd, YawFeedback
+from firmware_py.wire.messages import CtrlStatus, FeedbackStatus, RudderCmd, YawFeedback
 
 ARRAY_COMMAND = "uavcan.equipment.actuator.ArrayCommand"
 ACTUATOR_STATUS = "uavcan.equipment.actuator.Status"
@@ -272,6 +272,9 @@ class LinkSettings:
     actuator_every: float = 1.0
     servo_node_id: int = 40
     status_every: int = 100
+    node_status_every: int = 50  # CTRL_STATUS per NodeStatus (1 Hz at the DBC's 20 ms)
+    unique_id: bytes = b""
+    version: tuple[int, int] = (0, 0)
 
     @property
     def any(self) -> bool:
@@ -312,6 +315,8 @@ class DroneCanLink:
         self.commands_sent = self.commands_held = self.commands_received = self.commands_rejected = 0
         if role == PLANT and s.attitude:
             _check_node_id(s.ahrs_node_id, "AHRS")
+        self.node = NodeServices(s.node_id, s.node_status_every, s.unique_id, s.version) if role == CONTROLLER \
+            else None
 
     # -- out ----------------------------------------------------------------------------------------------------
     def frames(self, msg: object) -> list[tuple[int, bytes]] | None:
@@ -336,6 +341,17 @@ class DroneCanLink:
         self.commands_sent += 1
         return [(self.commander.can_id, f) for f in self.commander.frames(cmd)]
 
+    def after(self, msg: object) -> list[tuple[int, bytes]]:
+        """Frames to send after ``msg`` (the controller: its NodeStatus with a CTRL_STATUS when due, and the service
+        responses waiting)."""
+        node = self.node
+        if node is None:
+            return []
+        out = node.after_status(msg.state, msg.faults) if type(msg) is CtrlStatus else []  # type: ignore[attr-defined]
+        if node.pending:
+            out, node.pending = out + node.pending, []
+        return out
+
     def final(self, cmd: RudderCmd) -> list[tuple[int, bytes]]:
         """The frames of ``cmd`` now, whatever the send rate (the neutral command on stop)."""
         self._phase = 1.0
@@ -346,6 +362,9 @@ class DroneCanLink:
         s = self.settings
         message_type = -1 if can_id & 0x80 else (can_id >> 8) & 0xFFFF  # a service: no message type
         if self.role == CONTROLLER:
+            if message_type == -1:
+                self.node.take(can_id, data)  # type: ignore[union-attr]
+                return None
             if s.attitude and message_type == self._solution_id:
                 return self.attitude.feed(can_id, data)
             if s.actuators:
@@ -401,12 +420,38 @@ def link_for(role: str, settings: Any, *, ahrs_node_id: int = 30, servo_node_id:
     (``servo_node_id`` + 0..3); UNITLESS full deflection is the controller's ``rudder_limit_deg``; the actuator
     rate applies in timer timing (every step answers in feedback timing)."""
     every = 1.0 if settings.timing == "feedback" else min(1.0, settings.actuator_rate_hz / settings.rate_hz)
+    major, minor, *_ = [*(int(p) if p.isdigit() else 0 for p in _package_version().split(".")), 0, 0]
     return DroneCanLink(role, LinkSettings(
         actuators=settings.actuators == "dronecan", attitude=settings.attitude == "dronecan",
         node_id=settings.node_id,
         ahrs_node_id=settings.ahrs_node_id if role == CONTROLLER else (settings.ahrs_node_id or ahrs_node_id),
         actuator_ids=settings.actuator_ids, command_type=settings.command_type,
-        full_deflection_deg=settings.rudder_limit_deg, actuator_every=every, servo_node_id=servo_node_id))
+        full_deflection_deg=settings.rudder_limit_deg, actuator_every=every, servo_node_id=servo_node_id,
+        node_status_every=max(1, round(1000.0 / settings.status_period_ms)),
+        unique_id=unique_id(settings.node_id), version=(major, minor)))
+
+
+def _package_version() -> str:
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version("duav")
+    except importlib.metadata.PackageNotFoundError:
+        return "0.0"
+
+
+def unique_id(node_id: int) -> bytes:
+    """GetNodeInfo's 16-byte unique id: this machine (``/etc/machine-id``, else its MAC address) and the node id,
+    through SHA-256 (stable across restarts, different per machine and per node)."""
+    import hashlib
+    import uuid
+    from pathlib import Path
+
+    try:
+        machine = Path("/etc/machine-id").read_text().strip()
+    except OSError:
+        machine = ""
+    return hashlib.sha256(f"{machine or uuid.getnode()}:{node_id}".encode()).digest()[:16]
 
 
 class DroneCanObserver:
@@ -449,3 +494,78 @@ class DroneCanObserver:
         if len(rudders) != 4:
             return name, Rejected(RejectReason.MALFORMED, can_id, f"ArrayCommand of {len(rudders)} commands")
         return name, Accepted(RudderCmd(rudders), 0, can_id)  # type: ignore[arg-type]
+
+
+# --- the controller as a DroneCAN node: NodeStatus, GetNodeInfo ----------------------------------------------
+
+NODE_STATUS = "uavcan.protocol.NodeStatus"
+GET_NODE_INFO = "uavcan.protocol.GetNodeInfo"
+NODE_NAME = "org.duav.yaw_controller"
+
+
+def node_health_mode(state: int, faults: int) -> tuple[str, str, int, int]:
+    """(health, mode, sub_mode, vendor_specific_status_code) of the controller's NodeStatus: BOOT is
+    INITIALIZATION, every other state OPERATIONAL; FAILSAFE is health ERROR, an active fault outside FAILSAFE
+    (saturated, an overrun, an id conflict ...) WARNING, else OK; sub_mode is CTRL_STATUS.STATE, the vendor code
+    CTRL_STATUS.FAULTS (the DBC's values)."""
+    from firmware_py.wire.messages import CtrlState
+
+    mode = "MODE_INITIALIZATION" if state == CtrlState.BOOT else "MODE_OPERATIONAL"
+    health = "HEALTH_ERROR" if state == CtrlState.FAILSAFE else "HEALTH_WARNING" if faults else "HEALTH_OK"
+    return health, mode, int(state) & 0x7, int(faults) & 0xFFFF
+
+
+class NodeServices:
+    """NodeStatus every ``status_every`` CTRL_STATUS (1 Hz), and the answer to GetNodeInfo requests addressed to
+    ``node_id`` (name, software version, a unique id); responses wait in ``pending`` until the next send."""
+
+    def __init__(self, node_id: int, status_every: int, unique_id: bytes, version: tuple[int, int]) -> None:
+        _check_node_id(node_id, "controller")
+        self.node_id, self.status_every = node_id, max(1, status_every)
+        self.unique_id, self.version = unique_id[:16].ljust(16, b"\0"), version
+        self._status = dsdl.data_type(NODE_STATUS)
+        self._info = dsdl.data_type(GET_NODE_INFO)
+        self._rx = transfer.Reassembler({(self._info.data_type_id, True): self._info.crc_seed})
+        self._statuses = 0
+        self._tid = 0
+        self._last: dict[str, int] = {"uptime_sec": 0, "health": 0, "mode": 1, "sub_mode": 0,
+                                      "vendor_specific_status_code": 0}
+        self.pending: list[tuple[int, bytes]] = []
+        self.info_requests = 0
+
+    def _node_status(self, state: int, faults: int) -> dict[str, int]:
+        c = self._status.constants
+        health, mode, sub_mode, vendor = node_health_mode(state, faults)
+        return {"uptime_sec": self._statuses // self.status_every, "health": int(c[health]), "mode": int(c[mode]),
+                "sub_mode": sub_mode, "vendor_specific_status_code": vendor}
+
+    def after_status(self, state: int, faults: int) -> list[tuple[int, bytes]]:
+        """Called with every CTRL_STATUS sent: the NodeStatus frame when one is due."""
+        due = self._statuses % self.status_every == 0
+        self._last = self._node_status(state, faults)
+        self._statuses += 1
+        if not due:
+            return []
+        payload = self._status.message.encode(self._last)  # type: ignore[union-attr]
+        can_id = transfer.message_id(transfer.PRIORITY_LOW, self._status.data_type_id, self.node_id)
+        frames = transfer.frames(payload, self._tid, self._status.crc_seed)
+        self._tid = (self._tid + 1) % transfer.TRANSFER_ID_MODULO
+        return [(can_id, f) for f in frames]
+
+    def take(self, can_id: int, data: bytes | bytearray) -> None:
+        """A service frame: a GetNodeInfo request to this node is answered (into ``pending``)."""
+        if not can_id & 0x80 or not can_id & 0x8000 or (can_id >> 8) & 0x7F != self.node_id:
+            return
+        if (can_id >> 16) & 0xFF != self._info.data_type_id:
+            return
+        got = self._rx.feed(can_id, data)
+        if not isinstance(got, transfer.Transfer):
+            return
+        self.info_requests += 1
+        major, minor = self.version
+        payload = self._info.response.encode({  # type: ignore[union-attr]
+            "status": self._last, "software_version": {"major": major, "minor": minor},
+            "hardware_version": {"unique_id": self.unique_id}, "name": NODE_NAME.encode()})
+        reply = transfer.service_id(got.header.priority, self._info.data_type_id, False, got.header.source,
+                                    self.node_id)
+        self.pending += [(reply, f) for f in transfer.frames(payload, got.transfer_id, self._info.crc_seed)]

@@ -78,6 +78,7 @@ def test_every_dronecan_frame_of_a_run_is_read_alike_by_the_dronecan_package(tmp
     assert kinds["uavcan.equipment.actuator.ArrayCommand"] >= 300
     assert kinds["uavcan.equipment.ahrs.Solution"] >= 300
     assert kinds["uavcan.equipment.actuator.Status"] >= 4  # the four servos answer (every 100 steps)
+    assert kinds["uavcan.protocol.NodeStatus"] >= 1  # the controller announces itself (1 Hz, the first at once)
 
 
 def test_the_metrics_of_a_dronecan_recording_are_read_from_its_29_bit_frames(tmp_path: Path) -> None:

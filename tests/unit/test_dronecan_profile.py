@@ -197,3 +197,50 @@ def test_the_dronecan_profile_fits_half_the_bus_at_its_default_rates() -> None:
     assert busload.dronecan_load(rates, default) <= 0.50
     at_1khz = {**default, "ArrayCommand": 1000.0, "ahrs.Solution": 1000.0}
     assert busload.dronecan_load(rates, at_1khz) > 1.0  # why the profile has its own rates
+
+
+# --- the controller as a DroneCAN node ---------------------------------------------------------------------
+
+
+def test_node_status_at_1_hz_with_the_state_mapped_and_get_node_info_answered_to_a_dronecan_client() -> None:
+    from firmware_py import config
+    from firmware_py.wire.messages import CtrlFault, CtrlState, CtrlStatus, Law
+
+    settings = config.build(actuators="dronecan", attitude="dronecan", node_id=42)
+    link = profile.link_for(profile.CONTROLLER, settings)
+
+    def status(state: CtrlState, faults: int = 0) -> CtrlStatus:
+        return CtrlStatus(state, CtrlFault(faults), Law.TDE_ISMC, False, 0, 0, 0, 0.0)
+
+    sent = [link.after(status(CtrlState.BOOT))] + [link.after(status(CtrlState.TRACKING)) for _ in range(49)]
+    sent += [link.after(status(CtrlState.FAILSAFE, 1))] + [link.after(status(CtrlState.ARMED, 8)) for _ in range(50)]
+    due = [k for k, frames in enumerate(sent) if frames]
+    assert due == [0, 50, 100]  # one NodeStatus per 50 CTRL_STATUS (20 ms): 1 Hz
+    node_status = dronecan.uavcan.protocol.NodeStatus
+    seen = []
+    for k in due:
+        (can_id, data), = sent[k]
+        got = _their_transfer(can_id, [data])
+        assert got.source_node_id == 42 and got.data_type_id == 341
+        p = got.payload
+        seen.append((p.uptime_sec, p.health, p.mode, p.sub_mode, p.vendor_specific_status_code))
+    assert seen == [(0, node_status().HEALTH_OK, node_status().MODE_INITIALIZATION, 0, 0),
+                    (1, node_status().HEALTH_ERROR, node_status().MODE_OPERATIONAL, 4, 1),
+                    (2, node_status().HEALTH_WARNING, node_status().MODE_OPERATIONAL, 2, 8)]
+    # a GetNodeInfo request from a dronecan client (node 100) to node 42
+    request = dt.Transfer(transfer_id=9, source_node_id=100, dest_node_id=42, service_not_message=True,
+                          request_not_response=True, transfer_priority=transfer.PRIORITY_MEDIUM,
+                          payload=dronecan.uavcan.protocol.GetNodeInfo.Request()).to_frames()
+    for f in request:
+        assert link.take(f.message_id, bytes(f.bytes)) is None
+    reply = link.after(status(CtrlState.TRACKING))
+    assert reply and {can_id for can_id, _ in reply} == {transfer.service_id(transfer.PRIORITY_MEDIUM, 1, False, 100,
+                                                                                42)}
+    got = _their_transfer(reply[0][0], [d for _, d in reply])
+    assert got.transfer_id == 9 and not got.request_not_response and got.dest_node_id == 100
+    info = got.payload
+    assert bytes(info.name).decode() == profile.NODE_NAME
+    assert (info.software_version.major, info.software_version.minor) == (0, 1)
+    assert bytes(info.hardware_version.unique_id) == profile.unique_id(42) != profile.unique_id(43)
+    assert info.status.sub_mode == 2  # the status when the request came: ARMED
+    assert link.after(status(CtrlState.TRACKING)) == []  # answered once
