@@ -84,12 +84,14 @@ def score(frames: Iterable[can.Message], rate_hz: float = 1000.0, full_deflectio
     for fr in frames:
         t_begin = fr.timestamp if t_begin is None else t_begin
         t_end = fr.timestamp
-        if fr.is_extended_id and not fr.is_error_frame and not fr.is_remote_frame:
-            if observer is None:
-                from firmware_py.wire.profile import DroneCanObserver
+        if observer is None and fr.is_extended_id:
+            from firmware_py.wire.profile import DroneCanObserver
 
-                observer = DroneCanObserver(full_deflection_deg)
-            kind, got = observer.take(fr.arbitration_id, fr.data)
+            observer = DroneCanObserver(full_deflection_deg)
+        kind, got = ("", None)
+        if fr.is_extended_id and not fr.is_error_frame and not fr.is_remote_frame:
+            kind, got = observer.take(fr.arbitration_id, fr.data)  # type: ignore[union-attr]
+        if kind:  # a DroneCAN type of the profile (any other 29-bit frame: the DBC decoder's EXTENDED_ID)
             if got is None:
                 continue  # a transfer under way, or a DroneCAN type the score does not read
             if not isinstance(got, Accepted):

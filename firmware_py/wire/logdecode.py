@@ -5,6 +5,12 @@ verdict of a frame depends on the frames before it exactly as on the live bus.
 Verdict strings: ``"ok"``, ``"ok (n lost)"`` or the ``RejectReason`` name.
 For rejected frames of a known id, ``fields`` holds a best-effort raw cantools
 decode (physical values, no validation) to help debugging; otherwise ``{}``.
+
+29-bit data frames are read as DroneCAN (the profile's types, ``firmware_py.wire.dsdl``): the frame that ends a
+transfer carries its DSDL name, its decoded fields and ``"ok"`` (or the transport's fault: ``TOGGLE``,
+``CRC_MISMATCH``, ...); the frames before it in the transfer say ``"in transfer"``; a 29-bit frame of no type of
+the profile stays ``EXTENDED_ID``, as the DBC decoder calls it (a multi-frame transfer of an unknown type cannot
+even be checked: its signature is unknown).
 """
 
 from __future__ import annotations
@@ -60,11 +66,52 @@ def _verdict(result: DecodeResult) -> str:
     return result.reason.name
 
 
+class _DroneCan:
+    """The DroneCAN side of ``decode_frames``: transfers reassembled per identifier, payloads decoded."""
+
+    def __init__(self) -> None:
+        from firmware_py.wire import dsdl, transfer
+
+        self.transfer = transfer
+        self.types = {(t.data_type_id, t.is_service): t for t in dsdl.profile().values()}
+        self.rx = transfer.Reassembler({k: t.crc_seed for k, t in self.types.items()})
+
+    def row(self, frame: can.Message) -> DecodedFrame:
+        transfer = self.transfer
+        header = transfer.Header.of(frame.arbitration_id)
+        t = self.types.get((header.data_type_id, header.is_service))
+        if t is None:
+            return DecodedFrame(float(frame.timestamp), frame.arbitration_id, None, {}, "EXTENDED_ID",
+                                bytes(frame.data))
+        name = t.name.rpartition(".")[2] + ("" if not header.is_service else ".Request" if header.request
+                                            else ".Response")
+        got = self.rx.feed(frame.arbitration_id, bytes(frame.data))
+        fields: dict[str, Any] = {}
+        if got is None:
+            verdict = "in transfer"
+        elif isinstance(got, transfer.Dropped):
+            verdict = got.fault.name
+        else:
+            codec = t.message if not header.is_service else t.request if header.request else t.response
+            try:
+                fields = {"source": header.source, "transfer_id": got.transfer_id,
+                          **codec.decode(got.payload)}  # type: ignore[union-attr]
+                verdict = "ok"
+            except ValueError:
+                verdict = "MALFORMED"
+        return DecodedFrame(float(frame.timestamp), frame.arbitration_id, name, fields, verdict, bytes(frame.data))
+
+
 def decode_frames(frames: Iterable[can.Message]) -> list[DecodedFrame]:
-    """Run ``frames`` through a fresh ``Decoder``; one row per frame."""
+    """Run ``frames`` through a fresh ``Decoder`` (29-bit data frames: DroneCAN); one row per frame."""
     decoder = Decoder()
+    dronecan: _DroneCan | None = None
     rows = []
     for frame in frames:
+        if frame.is_extended_id and not frame.is_error_frame and not frame.is_remote_frame:
+            dronecan = dronecan or _DroneCan()
+            rows.append(dronecan.row(frame))
+            continue
         result = decoder.decode_can(frame)
         spec = None if frame.is_extended_id else specs_by_id().get(frame.arbitration_id)
         rows.append(

@@ -244,3 +244,22 @@ def test_node_status_at_1_hz_with_the_state_mapped_and_get_node_info_answered_to
     assert bytes(info.hardware_version.unique_id) == profile.unique_id(42) != profile.unique_id(43)
     assert info.status.sub_mode == 2  # the status when the request came: ARMED
     assert link.after(status(CtrlState.TRACKING)) == []  # answered once
+
+
+def test_duav_decode_reads_dronecan_transfers_and_names_their_faults() -> None:
+    import can
+
+    from firmware_py.wire.logdecode import decode_frames, format_rows
+
+    can_id, frames = profile.ahrs_solution(30, 20.0, 1.5, 3)
+    bad_id, bad = profile.ahrs_solution(30, 20.0, 1.5, 4)
+    bad[1] = bytes((bad[1][0] ^ 1,)) + bad[1][1:]
+    log = [can.Message(arbitration_id=i, data=d, is_extended_id=True, timestamp=k * 1e-4)
+           for k, (i, d) in enumerate([(can_id, f) for f in frames] + [(bad_id, f) for f in bad])]
+    rows = decode_frames(log)
+    assert [r.verdict for r in rows] == ["in transfer"] * 4 + ["ok"] + ["in transfer"] * 4 + ["CRC_MISMATCH"]
+    assert {r.name for r in rows} == {"Solution"}
+    done = rows[4].fields
+    assert done["source"] == 30 and done["transfer_id"] == 3
+    assert done["angular_velocity"][2] == pytest.approx(math.radians(1.5), rel=1e-3)
+    assert format_rows(rows).endswith("10 frames (CRC_MISMATCH: 1, in transfer: 8, ok: 1)\n")
