@@ -150,6 +150,53 @@ command (0x050) > feedback (0x100) > rudder command (0x101) > setpoint (0x110) >
 """
 
 
+def markdown_dronecan() -> str:
+    """The DroneCAN profile's part of the contract, generated from the DSDL (``firmware_py.wire.dsdl``) and the
+    profile's own encoders (frames as sent)."""
+    from firmware_py.config import ControllerSettings
+    from firmware_py.wire import busload, dsdl, profile
+    from firmware_py.wire.messages import CtrlState
+
+    shapes = busload.dronecan_transfers()
+    defaults = ControllerSettings()
+    sent = {profile.ARRAY_COMMAND: ("controller", f"[dronecan] actuator_rate_hz ({defaults.actuator_rate_hz:g} Hz)",
+                                    shapes["ArrayCommand"]),
+            profile.ACTUATOR_STATUS: ("each servo", "the servo's (HIL: every 100 commands)", shapes["actuator.Status"]),
+            profile.AHRS_SOLUTION: ("the AHRS", "the AHRS's (HIL: every step)", shapes["ahrs.Solution"]),
+            profile.NODE_STATUS: ("controller (with a DroneCAN link)", "1 Hz", [8]),
+            profile.GET_NODE_INFO: ("controller answers", "on request", None)}
+    lines = ["", "## DroneCAN profile (29-bit frames)", "",
+             "With `[wire] actuators = \"dronecan\"` and/or `[wire] attitude = \"dronecan\"` (flags `--actuators`, "
+             "`--attitude`) the servo and feedback links are DroneCAN (UAVCAN v0) transfers; the flight computer's "
+             "link above stays on these 11-bit frames. Data type ids, signatures and layouts are the DSDL's as "
+             "shipped in the `dronecan` package (generated here, as this document is from the DBC); "
+             "`docs/dronecan.md` describes the profile.", "",
+             "| data type | id | signature | max payload B | sender | rate | frames as sent (bytes incl. tail) |",
+             "|---|---|---|---|---|---|---|"]
+    for name, (who, rate, frames) in sent.items():
+        t = dsdl.data_type(name)
+        kind = "service " if t.is_service else ""
+        lines.append(f"| `{name}` | {kind}{t.data_type_id} | `0x{t.signature:016X}` | {t.max_payload} | {who} | "
+                     f"{rate} | {'-' if frames is None else ', '.join(map(str, frames))} |")
+    lines += ["", "Node ids: the controller `[dronecan] node_id` (default 10); the AHRS `[dronecan] ahrs_node_id` "
+              "(0: any; the HIL's is 30); the HIL's servos 40-43. ArrayCommand: `actuator_id` = `[dronecan] "
+              "actuator_id_1..4`, UNITLESS (±1 = `rudder_limit_deg`) or POSITION (rad). ahrs.Solution: yaw from "
+              "the quaternion (unwrapped), yaw rate = angular_velocity z; refused as on the DBC path: transport "
+              "faults (CRC, toggle, start/end) as CRC_MISMATCH / MALFORMED, the transfer id as alive counter "
+              f"(repeat: STALE_COUNTER, step > {MAX_DELTA_COUNTER}: COUNTER_JUMP), non-finite values, a quaternion "
+              f"norm off 1 by more than {profile.QUATERNION_NORM_TOLERANCE}, yaw or rate outside the YAW_FEEDBACK "
+              "ranges.", "", "NodeStatus of the controller (one per 50 CTRL_STATUS, 1 Hz):", "",
+              "| CTRL_STATUS.STATE | health | mode | sub_mode | vendor_specific_status_code |", "|---|---|---|---|---|"]
+    for state in CtrlState:
+        for faults, what in ((0, "no fault"), (1, "a fault")):
+            if state is CtrlState.FAILSAFE and not faults:
+                continue
+            health, mode, sub, _ = profile.node_health_mode(int(state), faults)
+            lines.append(f"| {state.name} ({what}) | {health.removeprefix('HEALTH_')} | {mode.removeprefix('MODE_')} "
+                         f"| {sub} | CTRL_STATUS.FAULTS |")
+    return "\n".join(lines) + "\n"
+
+
 def markdown_document() -> str:
-    """The whole ``docs/can-contract.md``: rationale followed by ``markdown_layout()``."""
-    return _INTRO.format(mdc=MAX_DELTA_COUNTER, mdc1=MAX_DELTA_COUNTER + 1) + markdown_layout()
+    """The whole ``docs/can-contract.md``: rationale followed by ``markdown_layout()`` and the DroneCAN profile."""
+    return _INTRO.format(mdc=MAX_DELTA_COUNTER, mdc1=MAX_DELTA_COUNTER + 1) + markdown_layout() + markdown_dronecan()
