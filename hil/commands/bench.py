@@ -118,6 +118,11 @@ def _do_bench(args: argparse.Namespace) -> int:
     for row in sw["switches"]:  # type: ignore[index]
         print(f"  to {row['reference']}: plan taken up after {row['ticks_to_plan']} ticks, longest tick "
               f"{row['longest_tick_us'] / 1000:.2f} ms (the QP alone, inline: {sw['qp_s'][row['reference']]:.3f} s)")  # type: ignore[index]
+    pf = result["profile"]
+    td, tc = pf["tick_us"]["dbc"], pf["tick_us"]["dronecan"]  # type: ignore[index]
+    print(f"wire profile (two controllers alternating; DroneCAN: ArrayCommand every tick, ahrs.Solution feedback): "
+          f"dronecan p50 {tc['p50']:.1f} p99 {tc['p99']:.1f} us against dbc p50 {td['p50']:.1f} p99 {td['p99']:.1f} "
+          f"us, ratio p50 {pf['ratio_p50']:.3f} p99 {pf['ratio_p99']:.3f}")  # type: ignore[index]
     rt = result["realtime"]
     if rt:
         lat = rt["lateness_us"]  # type: ignore[index]
