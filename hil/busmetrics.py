@@ -27,10 +27,12 @@ from hil import metrics as metrics_mod
 class BusReport:
     samples: int = 0
     lockstep: bool = False
-    rmse: float | None = None
-    itae: float | None = None
-    iae: float | None = None
-    max_abs_error: float | None = None
+    # the error is the setpoint's YAW_REF minus the YAW the IMU reported: the measured yaw, as `duav sim`'s
+    # `*_measured` keys (the true yaw never crosses the bus)
+    rmse_measured: float | None = None
+    itae_measured: float | None = None
+    iae_measured: float | None = None
+    max_abs_error_measured: float | None = None
     control_tv: float | None = None
     horizon_s: float = 0.0
     frames: dict[str, int] = field(default_factory=dict)
@@ -52,8 +54,9 @@ class BusReport:
             return "-" if x is None else f"{x:.{d}f}"
         lines = [
             f"samples {self.samples} ({'lockstep' if self.lockstep else 'real time'}), horizon {self.horizon_s:.3f} s",
-            f"RMSE {f(self.rmse)} deg, ITAE {f(self.itae)} deg*s^2, IAE {f(self.iae)} deg*s, "
-            f"max|e| {f(self.max_abs_error)} deg, control TV {f(self.control_tv, 1)} deg",
+            f"RMSE {f(self.rmse_measured)} deg, ITAE {f(self.itae_measured)} deg*s^2, "
+            f"IAE {f(self.iae_measured)} deg*s, "
+            f"max|e| {f(self.max_abs_error_measured)} deg, control TV {f(self.control_tv, 1)} deg",
             "frames: " + ", ".join(f"{k} {v} ({self.rates_hz.get(k, 0):.0f} Hz)"
                                    for k, v in sorted(self.frames.items())),
             "E2E/decode rejections: " + (", ".join(f"{k} {v}" for k, v in sorted(self.e2e_errors.items())) or "none"),
@@ -130,10 +133,10 @@ def score(frames: Iterable[can.Message], rate_hz: float = 1000.0) -> BusReport:
         e = np.asarray(errors)
         dt = 1.0 / rate_hz
         itae = float(np.sum(np.asarray(t_s) * np.abs(e)) * dt)  # eq. (13); simulated time in lockstep
-        rep.rmse = float(metrics_mod.rmse(e))
-        rep.itae = itae
-        rep.iae = float(metrics_mod.iae(e, dt))
-        rep.max_abs_error = float(np.max(np.abs(e)))
+        rep.rmse_measured = float(metrics_mod.rmse(e))
+        rep.itae_measured = itae
+        rep.iae_measured = float(metrics_mod.iae(e, dt))
+        rep.max_abs_error_measured = float(np.max(np.abs(e)))
         rep.horizon_s = len(e) * dt
         rep.control_tv = float(metrics_mod.control_tv(np.asarray(rudders))) if len(rudders) > 1 else 0.0
     if latencies:

@@ -57,7 +57,8 @@ def bus_figure(report: BusReport, out_dir: Path, name: str = "hil_tracking.png",
     ax2.set_xlabel("time [s]")
     ax2.legend(ncol=4, fontsize=8)
     ax2.grid(True)
-    ax1.set_title(f"HIL run from the bus{' (' + law + ')' if law else ''}: RMSE {report.rmse or float('nan'):.4f} deg, "
+    ax1.set_title(f"HIL run from the bus{' (' + law + ')' if law else ''}: "
+                  f"RMSE {report.rmse_measured or float('nan'):.4f} deg, "
                   f"control TV {report.control_tv or float('nan'):.0f} deg, {report.samples} samples")
     return _save(fig, out_dir / name)
 
@@ -135,7 +136,7 @@ def rudder_comparison(runs: Sequence[tuple[str, BusReport]], out_dir: Path) -> P
             ax.plot(t, r[:, 0], lw=0.6)
         ax.set_ylabel("RUDDER_1 [deg]")
         ax.set_title(f"{law}: control TV {report.control_tv or float('nan'):.0f} deg, RMSE "
-                     f"{report.rmse or float('nan'):.3f} deg", fontsize=9)
+                     f"{report.rmse_measured or float('nan'):.3f} deg", fontsize=9)
         ax.grid(True)
     axes[-1, 0].set_xlabel("time [s]")
     return _save(fig, out_dir / "hil_rudders.png")

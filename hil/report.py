@@ -75,7 +75,8 @@ def result_rows(records: Sequence[RunRecord]) -> list[dict[str, object]]:
             "rmse": _num(m.rmse), "itae": _num(m.itae), "iae": _num(m.iae),
             "max_abs_error": _num(m.max_abs_error), "control_tv": _num(m.control_tv),
             "saturated_share": m.saturated_share, "horizon_s": m.horizon_s,
-            "rmse_measured": _num(seen.rmse), "itae_measured": _num(seen.itae), "diverged": r.diverged,
+            "rmse_measured": _num(seen.rmse), "itae_measured": _num(seen.itae), "iae_measured": _num(seen.iae),
+            "max_abs_error_measured": _num(seen.max_abs_error), "diverged": r.diverged,
         })
     return rows
 
@@ -83,7 +84,8 @@ def result_rows(records: Sequence[RunRecord]) -> list[dict[str, object]]:
 def as_json(result: SweepResult, settings: dict[str, object]) -> str:
     paper = {law: {ref: {"rmse": v[0], "itae": v[1]} for ref, v in refs.items()} for law, refs in PAPER.items()}
     units = dict(UNITS, rmse="deg (true yaw)", rmse_measured="deg (the yaw the IMU reports: what crosses the bus)",
-                 itae_measured="deg*s^2 (the yaw the IMU reports)")
+                 itae_measured="deg*s^2 (the yaw the IMU reports)", iae_measured="deg*s (the yaw the IMU reports)",
+                 max_abs_error_measured="deg (the yaw the IMU reports)")
     return json.dumps({
         "results": result_rows(result.records),
         "paper": paper,

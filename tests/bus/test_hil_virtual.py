@@ -25,8 +25,8 @@ def test_lockstep_on_virtual_bus_equals_sim_wire(tmp_path: Path, reference: str,
     rec = simulate(law, [reference], plant_params("paper"), duration_s=0.5, wire=True)[0]
     m = rec.metrics("measured")
     assert report.samples == len(rec.t_s) == 500
-    assert report.rmse == pytest.approx(m.rmse, rel=1e-9)
-    assert report.itae == pytest.approx(m.itae, rel=1e-9)
+    assert report.rmse_measured == pytest.approx(m.rmse, rel=1e-9)
+    assert report.itae_measured == pytest.approx(m.itae, rel=1e-9)
     assert report.control_tv == pytest.approx(m.control_tv, rel=1e-9)
     assert report.e2e_errors == {}
     assert "TRACKING" in report.controller_states
@@ -89,7 +89,8 @@ def test_duav_hil_log_writes_every_format_and_keeps_the_report(tmp_path: Path, s
     hil = json.loads(out.stdout)
     assert hil["log"] == str(log) and hil["log_error"] is None and hil["samples"] == 100
     again = score_log(log)
-    assert (again.samples, again.rmse, again.control_tv) == (hil["samples"], hil["rmse"], hil["control_tv"])
+    assert ((again.samples, again.rmse_measured, again.control_tv)
+            == (hil["samples"], hil["rmse_measured"], hil["control_tv"]))
 
 
 def test_a_failing_log_writer_keeps_the_report(tmp_path: Path) -> None:
@@ -118,7 +119,29 @@ def test_duav_hil_runs_the_paper_law_beside_the_smooth_one(tmp_path: Path) -> No
     assert smooth <= 0.5 * paper, (paper, smooth)
     for law, d in zip(("tde-ismc", "tde-ismc-smooth"), docs, strict=True):
         want = simulate(law, ["c"], plant_params("realistic"), duration_s=2.0, wire=True)[0].metrics("measured")
-        assert d["rmse"] == pytest.approx(want.rmse, rel=1e-9) and d["control_tv"] == pytest.approx(want.control_tv,
-                                                                                                   rel=1e-9)
+        assert d["rmse_measured"] == pytest.approx(want.rmse, rel=1e-9)
+        assert d["control_tv"] == pytest.approx(want.control_tv, rel=1e-9)
     names = sorted(p.name for p in tmp_path.glob("*.png"))
     assert names == ["hil_rudders.png", "hil_tracking_tde-ismc-smooth.png", "hil_tracking_tde-ismc.png"]
+
+
+def test_duav_hil_and_duav_sim_wire_of_the_same_run_print_the_same_figures_under_the_same_keys() -> None:
+    """One name per quantity (issue 28): every key the two ``--json`` documents share means the same thing, so the
+    lockstep run on the bus and ``duav sim --wire`` of it give the same value under it; the error of the yaw the IMU
+    reports is ``*_measured`` in both, and the bare ``rmse`` (the true yaw, which never crosses the bus) is sim's alone."""
+    run = ["--law", "tde-ismc-smooth", "--reference", "c", "--duration", "0.5", "--plant", "realistic", "--json"]
+
+    def duav(*argv: str) -> dict:
+        out = subprocess.run([sys.executable, "-m", "duav", *argv], capture_output=True, text=True, cwd=ROOT,
+                             timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return json.loads(out.stdout)
+
+    hil = duav("hil", "--interface", "virtual", "--lockstep", *run)  # one law: one document
+    (sim,) = duav("sim", "--wire", *run)["results"]
+    shared = {k for k in set(hil) & set(sim) if isinstance(hil[k], float)}
+    assert shared >= {"rmse_measured", "itae_measured", "iae_measured", "max_abs_error_measured", "control_tv",
+                      "horizon_s"}, shared
+    for key in sorted(shared):
+        assert hil[key] == pytest.approx(sim[key], rel=1e-9), key
+    assert "rmse" in sim and "rmse" not in hil and sim["rmse"] != pytest.approx(sim["rmse_measured"], rel=1e-9)

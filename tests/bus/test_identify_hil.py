@@ -101,5 +101,6 @@ def test_the_controller_flies_the_configuration_written_from_the_recording(recor
                                   if isinstance(r, Accepted) and isinstance(r.message, RudderCmd)]
     identified, default = runs["identified"], runs["default"]
     assert "TRACKING" in identified["controller_states"] and identified["samples"] == 5000
-    assert identified["rmse"] == pytest.approx(default["rmse"], rel=0.1)  # it tracks as well as the nominal plant's
+    # it tracks as well as the nominal plant's
+    assert identified["rmse_measured"] == pytest.approx(default["rmse_measured"], rel=0.1)
     assert identified["commands"] != default["commands"]

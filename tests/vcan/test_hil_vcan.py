@@ -70,7 +70,8 @@ def sim_metrics(reference: str, law: str, duration_s: float, wire: bool, dt_s: f
     out = forkserver.run(argv, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     (row,) = json.loads(out.stdout)["results"]
-    return {"rmse": row["rmse_measured"], "itae": row["itae_measured"], "control_tv": row["control_tv"],
+    return {"rmse_measured": row["rmse_measured"], "itae_measured": row["itae_measured"],
+            "control_tv": row["control_tv"],
             "samples": round(row["horizon_s"] * (1 / dt_s))}
 
 
@@ -171,10 +172,10 @@ def test_lockstep_of_the_preview_law_on_a_generated_reference_equals_sim(
     --reference-source generated, as the other laws equal theirs."""
     res = lockstep_runs[PREVIEW_RUN]
     got, want = res.got, res.want
-    print(f"\npreview c/tde-preview on {res.channel}: HIL rmse {got['rmse']:.9f} tv {got['control_tv']:.3f}; "
-          f"sim --wire rmse {want['rmse']:.9f} tv {want['control_tv']:.3f}")
+    print(f"\npreview c/tde-preview on {res.channel}: HIL rmse {got['rmse_measured']:.9f} tv {got['control_tv']:.3f}; "
+          f"sim --wire rmse {want['rmse_measured']:.9f} tv {want['control_tv']:.3f}")
     assert got["samples"] == want["samples"]
-    for key in ("rmse", "itae", "control_tv"):
+    for key in ("rmse_measured", "itae_measured", "control_tv"):
         assert got[key] == pytest.approx(want[key], rel=1e-6), key
     assert got["e2e_errors"] == {} and "TRACKING" in got["controller_states"]
 
@@ -183,11 +184,12 @@ def test_lockstep_of_the_preview_law_on_a_generated_reference_equals_sim(
 def test_lockstep_equals_sim(run: Lockstep, lockstep_runs: dict[Lockstep, LockstepResult]) -> None:
     res = lockstep_runs[run]
     got, want = res.got, res.want
-    print(f"\n{run.reference}/{run.law} on {res.channel}: HIL rmse {got['rmse']:.9f} itae {got['itae']:.9f}; "
-          f"sim --wire rmse {want['rmse']:.9f} itae {want['itae']:.9f}")
+    print(f"\n{run.reference}/{run.law} on {res.channel}: HIL rmse {got['rmse_measured']:.9f} "
+          f"itae {got['itae_measured']:.9f}; "
+          f"sim --wire rmse {want['rmse_measured']:.9f} itae {want['itae_measured']:.9f}")
     assert got["samples"] == want["samples"]
-    assert got["rmse"] == pytest.approx(want["rmse"], rel=1e-6)
-    assert got["itae"] == pytest.approx(want["itae"], rel=1e-6)
+    assert got["rmse_measured"] == pytest.approx(want["rmse_measured"], rel=1e-6)
+    assert got["itae_measured"] == pytest.approx(want["itae_measured"], rel=1e-6)
     assert got["control_tv"] == pytest.approx(want["control_tv"], rel=1e-6)
     assert got["e2e_errors"] == {}
     assert "TRACKING" in got["controller_states"]
@@ -198,7 +200,7 @@ def test_lockstep_equals_sim(run: Lockstep, lockstep_runs: dict[Lockstep, Lockst
         assert dec.returncode == 0, dec.stderr[-2000:]
         assert "RUDDER_CMD(" in dec.stdout and "YAW_FEEDBACK(" in dec.stdout and "CTRL_STATUS(" in dec.stdout
         rep = score_log(res.candump).as_dict()
-        for key in ("samples", "rmse", "itae", "control_tv", "lockstep"):
+        for key in ("samples", "rmse_measured", "itae_measured", "control_tv", "lockstep"):
             assert rep[key] == got[key], key
 
 
@@ -236,8 +238,9 @@ def test_realtime_run_tracks_within_bound(vcan_channel: str) -> None:
     duration = 6.0
     got = hil_json("--law", "tde-ismc", "--reference", "c", "--rate-hz", str(RATE_HZ), "--duration", str(duration))
     bound = sim_metrics("c", "tde-ismc", duration, wire=True, dt_s=1 / RATE_HZ)
-    print(f"\nreal time at {RATE_HZ:g} Hz ({'VM' if IN_VM else 'native'}): RMSE {got['rmse']:.4f} deg "
-          f"(lockstep sim at that rate {bound['rmse']:.4f}), controller overruns {got['controller_overruns']}, "
+    print(f"\nreal time at {RATE_HZ:g} Hz ({'VM' if IN_VM else 'native'}): RMSE {got['rmse_measured']:.4f} deg "
+          f"(lockstep sim at that rate {bound['rmse_measured']:.4f}), "
+          f"controller overruns {got['controller_overruns']}, "
           f"latency {got['latency_us']}, rates {got['rates_hz']}")
     # documented bound (README): the exactness is lockstep's; real time must *track*, i.e. at most half the
     # error of not moving at all (the reference's RMS over the run, 6.6 deg: bound 3.3 deg). Measured in the VM:
@@ -245,7 +248,7 @@ def test_realtime_run_tracks_within_bound(vcan_channel: str) -> None:
     # the lockstep simulation at the same rate scores 0.72 deg.
     psi_d = evaluate(get_reference("c"), np.arange(0.0, duration, 1 / RATE_HZ))[0]
     assert got["samples"] > 0.8 * duration * RATE_HZ
-    assert got["rmse"] <= 0.5 * float(np.sqrt(np.mean(psi_d**2)))
+    assert got["rmse_measured"] <= 0.5 * float(np.sqrt(np.mean(psi_d**2)))
 
 
 def test_killing_the_plant_failsafe_then_recovery(vcan_channel: str, candump: Path) -> None:
@@ -340,7 +343,8 @@ def test_garbage_on_the_bus_is_rejected_and_tracking_continues(vcan_channel: str
     for reason in ("UNKNOWN_ID", "CRC_MISMATCH"):
         assert reason in summary, summary  # counted by reason in the controller too
     assert "STALE_COUNTER" in summary or "COUNTER_JUMP" in summary, summary
-    assert got["rmse"] == pytest.approx(want["rmse"], rel=1e-6), "garbage must not change what the law computes"
+    assert got["rmse_measured"] == pytest.approx(want["rmse_measured"], rel=1e-6), \
+        "garbage must not change what the law computes"
 
 
 def test_lockstep_by_hand_equals_the_simulator(vcan_channel: str, candump: Path) -> None:
@@ -362,11 +366,11 @@ def test_lockstep_by_hand_equals_the_simulator(vcan_channel: str, candump: Path)
     got = score_log(candump).as_dict()
     want = sim_metrics("c", "tde-ismc", LOCKSTEP_S, wire=True)
     log = ctrl_log.read_text()
-    print(f"\nby hand: bus rmse {got['rmse']:.9f}, sim --wire {want['rmse']:.9f}; controller states "
+    print(f"\nby hand: bus rmse {got['rmse_measured']:.9f}, sim --wire {want['rmse_measured']:.9f}; controller states "
           f"{got['controller_states']}")
     assert ctrl.returncode == 0, log[-2000:]
     assert got["samples"] == want["samples"]
-    assert got["rmse"] == pytest.approx(want["rmse"], rel=1e-6)
+    assert got["rmse_measured"] == pytest.approx(want["rmse_measured"], rel=1e-6)
     assert "TRACKING -> FAILSAFE" not in log, "the controller flapped"
 
 
@@ -376,7 +380,7 @@ def test_smooth_law_halves_the_control_tv_in_lockstep_on_the_realistic_plant(
     law's, and both equal the simulator."""
     for law, run in REALISTIC_RUNS.items():
         got, want = lockstep_runs[run].got, lockstep_runs[run].want
-        assert got["rmse"] == pytest.approx(want["rmse"], rel=1e-6), law
+        assert got["rmse_measured"] == pytest.approx(want["rmse_measured"], rel=1e-6), law
         assert got["control_tv"] == pytest.approx(want["control_tv"], rel=1e-6), law
     paper, smooth = (lockstep_runs[REALISTIC_RUNS[law]].got["control_tv"] for law in ("tde-ismc", "tde-ismc-smooth"))
     print(f"\nrealistic lockstep, {REALISTIC_RUNS['tde-ismc'].duration_s:g} s of (c): control TV paper "
