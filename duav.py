@@ -13,6 +13,7 @@ import importlib
 import os
 import sys
 from collections.abc import Sequence
+from importlib import metadata
 
 #: subcommand -> the module that implements it, in the order ``duav --help`` lists them
 COMMANDS = {
@@ -34,6 +35,14 @@ COMMANDS = {
 HIL_EXTRA = ("scipy", "matplotlib")  # what `pip install duav[hil]` adds for the harness
 
 
+def version() -> str:
+    """The installed distribution's version (``pyproject.toml``'s, through the package metadata)."""
+    try:
+        return metadata.version("duav")
+    except metadata.PackageNotFoundError:  # run from a checkout that was never installed
+        return "unknown (not installed: pip install .)"
+
+
 def build_parser(names: Sequence[str] = tuple(COMMANDS)) -> argparse.ArgumentParser:
     """The parser with the subcommands ``names`` (all of them for ``duav --help``)."""
     parser = argparse.ArgumentParser(
@@ -41,6 +50,8 @@ def build_parser(names: Sequence[str] = tuple(COMMANDS)) -> argparse.ArgumentPar
         description="Yaw controller of a single ducted-fan UAV (TDE-ISMC / SMC) as a CAN-bus actuator "
         "controller, with a hardware-in-the-loop plant node.",
     )
+    parser.add_argument("--version", action="version", version=f"duav {version()}",
+                        help="print the installed version (the package metadata) and exit")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in names:
         importlib.import_module(COMMANDS[name]).add_subparser(sub)

@@ -9,6 +9,10 @@
                                    every ``vcan`` test on a real vcan0 (natively, or inside one virtme-ng
                                    VM boot, installing qemu, a Debian kernel, can-utils and virtme-ng),
                                    and ends with one line ``N passed, N failed, N skipped``.
+``python3 -m testbed docs``  installs the project with its docs extra and builds the documentation site
+                                   (``sphinx-build -W --keep-going``: a warning fails it), printing where
+                                   the HTML is; the test command builds it too, beside ruff's lint and format
+                                   checks.
 ``python3 -m testbed lock``  regenerates ``constraints.txt`` from the newest releases (see below).
 
 Reproducible installs: both commands install the library versions the suite was last green with, pinned in
@@ -46,7 +50,9 @@ def say(text: str) -> None:
 
 CONSTRAINTS = ROOT / "constraints.txt"
 #: every extra of pyproject.toml: what the lock must cover (the demo and the test command install subsets of it)
-ALL_EXTRAS = "hil,test,vm"
+ALL_EXTRAS = "hil,test,vm,docs"
+DOCS = ROOT / "docs"
+DOCS_HTML = ROOT / "out" / "docs" / "html"
 
 
 def pip_install(extras: str, latest: bool = False) -> None:
@@ -148,6 +154,38 @@ class Beside:
             self.proc.wait()
 
 
+def build_docs(source: Path = DOCS, html: Path = DOCS_HTML) -> int:
+    """``sphinx-build -W --keep-going`` of ``source`` into ``html``, the environment fresh (``-E``: every figure the
+    build step runs comes from this checkout's code); its exit code (a warning is an error)."""
+    doctrees = html.parent / f"{html.name}.doctrees"
+    cmd = [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-E", "-q", "-b", "html", "-d", str(doctrees),
+           str(source), str(html)]
+    return subprocess.run(cmd, cwd=ROOT).returncode
+
+
+def docs(args: argparse.Namespace) -> int:
+    pip_install("docs", args.latest)
+    say(f"sphinx-build -W --keep-going {DOCS.relative_to(ROOT)} {DOCS_HTML.relative_to(ROOT)}")
+    t0 = time.monotonic()
+    code = build_docs()
+    if code == 0:
+        say(f"built in {time.monotonic() - t0:.0f} s: open {DOCS_HTML / 'index.html'}")
+    else:
+        say(f"the documentation build failed (exit {code}): every warning above is an error")
+    return code
+
+
+#: the checks that are no pytest run, each counted as one test: ruff's lint, ruff's format check, the docs build
+def checks() -> dict[str, int]:
+    ruff = [sys.executable, "-m", "ruff"]
+    codes = {"ruff check": subprocess.run([*ruff, "check", "."], cwd=ROOT).returncode,
+             "ruff format --check": subprocess.run([*ruff, "format", "--check", "--quiet", "."], cwd=ROOT).returncode,
+             "docs": build_docs()}
+    for name, code in codes.items():
+        say(f"{name}: {'ok' if code == 0 else f'FAILED (exit {code})'}")
+    return codes
+
+
 def host_workers() -> list[str]:
     """pytest-xdist's workers for the host tests, one per CPU (measured on 2 cores: 159 s against 230 s in one
     process); a machine with one CPU runs them in this process."""
@@ -158,9 +196,14 @@ def host_workers() -> list[str]:
 def test(args: argparse.Namespace) -> int:
     phases: dict[str, float] = {}
     t0 = time.monotonic()
-    pip_install("test,vm", args.latest)
+    pip_install("test,vm,docs", args.latest)
     phases["install_s"] = time.monotonic() - t0
     totals: dict[str, int] = {}
+    t0 = time.monotonic()
+    check_codes = checks()
+    phases["checks_s"] = time.monotonic() - t0
+    totals["passed"] = sum(code == 0 for code in check_codes.values())
+    totals["failed"] = sum(code != 0 for code in check_codes.values())
     systemd_argv = [sys.executable, "-m", "testbed.systemd_runner", "--timeout", str(args.systemd_timeout)]
     # the systemd phase's one-vCPU VM runs beside the host tests (measured on 2 cores: 260 s beside them, which
     # took 282 s, against 246 s alone), never beside the vcan tests, whose real-time runs need the guest's CPU
@@ -200,10 +243,11 @@ def test(args: argparse.Namespace) -> int:
         if not counts:
             say(f"the {phase} phase did not report (runner exit {code})")
             failed += 1
-    print(f"host tests: {host}; systemd steps: {systemd}; vcan tests: {vcan}")
+    print(f"checks: {check_codes}; host tests: {host}; systemd steps: {systemd}; vcan tests: {vcan}")
     print(phase_line(phases))
     print(f"{totals.get('passed', 0)} passed, {failed} failed, {totals.get('skipped', 0)} skipped")
-    return 0 if host_code == 0 and systemd_code == 0 and vcan_code == 0 and failed == 0 else 1
+    return 0 if host_code == 0 and systemd_code == 0 and vcan_code == 0 and failed == 0 and not any(
+        check_codes.values()) else 1
 
 
 def phase_line(phases: dict[str, float]) -> str:
@@ -212,7 +256,10 @@ def phase_line(phases: dict[str, float]) -> str:
     there is none)."""
     boot = phases.get("vm_boot_s")
     vcan = phases.get("vcan_phase_s", 0.0) - (boot or 0.0)
-    parts = [f"install {phases.get('install_s', 0):.0f} s", f"host tests {phases.get('host_tests_s', 0):.0f} s"]
+    parts = [f"install {phases.get('install_s', 0):.0f} s"]
+    if "checks_s" in phases:
+        parts.append(f"ruff and docs {phases['checks_s']:.0f} s")
+    parts.append(f"host tests {phases.get('host_tests_s', 0):.0f} s")
     if "systemd_s" in phases:
         parts.append(f"systemd {phases['systemd_s']:.0f} s" + (" (beside the host tests)"
                                                                if phases.get("systemd_beside") else ""))
@@ -255,7 +302,9 @@ def main(argv: list[str] | None = None) -> int:
     d = sub.add_parser("demo", help="install and run the HIL demo")
     d.add_argument("--reference", default="c", choices=("a", "b", "c", "d"), help="reference (default: c)")
     d.set_defaults(func=demo)
-    for p in (t, d):
+    dc = sub.add_parser("docs", help="install the docs extra and build the documentation site (warnings are errors)")
+    dc.set_defaults(func=docs)
+    for p in (t, d, dc):
         p.add_argument("--latest", action="store_true", help="install the newest releases instead of the versions "
                        f"pinned in {CONSTRAINTS.name} (to find an upstream break on purpose)")
     lk = sub.add_parser("lock", help=f"regenerate {CONSTRAINTS.name} from the newest releases (a fresh venv)")

@@ -1,0 +1,193 @@
+"""Sphinx directives that put the project's own output on the pages, so no figure is typed in by hand.
+
+``duav-table``
+    A table from a ``duav ... --json`` document: run at build time (``:command:``, the arguments after ``duav``)
+    or read from a stored run (``:stored: NAME``, ``docs/figures/NAME.json``, see ``stored_figures.py``; the
+    page then says the command and the date it ran). ``:rows:`` is the dotted path of the list (or object) whose
+    items are the rows (empty: the document itself, a list or one object); ``:where: key=value`` keeps some
+    rows; each line of the body is one column, ``header = path :format``, the path dotted into the row
+    (``rmse.p95``; ``#`` the row's key when ``:rows:`` names an object), the format a Python format spec.
+
+``duav-figure``
+    A PNG written by a ``duav ... --plot DIR`` command at build time (``:command:`` without ``--plot``, ``:file:``
+    the PNG's name in DIR), shown with the command beside it.
+
+``duav-json-keys``
+    The ``--json`` key reference: every key of every command with its unit and meaning, from
+    ``docs/json-keys.toml`` (``tests/unit/test_docs.py`` checks that file against each command's real output).
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any, ClassVar
+
+import stored_figures
+from docutils import nodes
+from docutils.parsers.rst import directives
+from sphinx.application import Sphinx
+from sphinx.util.docutils import SphinxDirective
+
+DOCS = Path(__file__).resolve().parents[1]
+ROOT = DOCS.parent
+GENERATED = DOCS / "_generated"  # build products (PNGs); not committed
+
+_runs: dict[tuple[str, ...], str] = {}  # one build runs each command once
+
+
+def run_duav(argv: list[str]) -> str:
+    """``duav ARGV``'s standard output (the build's own interpreter); a failing command fails the build."""
+    key = tuple(argv)
+    if key not in _runs:
+        done = subprocess.run([sys.executable, "-m", "duav", *argv], cwd=ROOT, capture_output=True, text=True,
+                              timeout=600)
+        if done.returncode != 0:
+            raise RuntimeError(f"duav {' '.join(argv)} exited {done.returncode}: {done.stderr[-1500:]}")
+        _runs[key] = done.stdout
+    return _runs[key]
+
+
+def dig(doc: Any, path: str) -> Any:
+    """``doc`` at the dotted ``path`` (list items by their index)."""
+    for part in filter(None, path.split(".")):
+        doc = doc[int(part)] if isinstance(doc, list) else doc[part]
+    return doc
+
+
+def rows_of(doc: Any, rows: str, where: str) -> list[tuple[str, Any]]:
+    """(key, row) pairs: the items of the list at ``rows``, or the (name, value) pairs of the object there."""
+    at = dig(doc, rows)
+    pairs = list(at.items()) if isinstance(at, dict) and rows else \
+        [(str(i), r) for i, r in enumerate(at if isinstance(at, list) else [at])]
+    for cond in filter(None, where.split(",")):
+        key, _, want = cond.partition("=")
+        pairs = [(k, r) for k, r in pairs if str(dig(r, key.strip())) == want.strip()]
+    return pairs
+
+
+def cell(key: str, row: Any, path: str, fmt: str) -> str:
+    value = key if path == "#" else dig(row, path)
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    return format(value, fmt) if fmt else str(value)
+
+
+def parse_columns(lines: list[str]) -> list[tuple[str, str, str]]:
+    cols = []
+    for line in filter(None, (ln.strip() for ln in lines)):
+        header, _, spec = line.rpartition("=")
+        path, _, fmt = spec.strip().partition(" :")
+        cols.append((header.strip(), path.strip(), fmt.strip()))
+    return cols
+
+
+def table_node(headers: list[str], body: list[list[str]], literal: bool = False) -> nodes.table:
+    """A table of text cells (``literal``: the first column as code)."""
+    table = nodes.table(classes=["duav-table"])
+    group = nodes.tgroup(cols=len(headers))
+    table += group
+    group.extend(nodes.colspec(colwidth=1) for _ in headers)
+
+    def row(cells: list[str], first_literal: bool) -> nodes.row:
+        r = nodes.row()
+        for i, text in enumerate(cells):
+            entry = nodes.entry()
+            entry += nodes.paragraph("", "", nodes.literal(text, text) if first_literal and i == 0
+                                     else nodes.Text(text))
+            r += entry
+        return r
+
+    head = nodes.thead()
+    head += row(headers, False)
+    tbody = nodes.tbody()
+    tbody.extend(row(cells, literal) for cells in body)
+    group += head
+    group += tbody
+    return table
+
+
+class DuavTable(SphinxDirective):
+    has_content = True
+    option_spec: ClassVar[dict[str, Any]] = {"command": directives.unchanged, "stored": directives.unchanged,
+                                             "rows": directives.unchanged, "where": directives.unchanged}
+
+    def run(self) -> list[nodes.Node]:
+        stored = self.options.get("stored")
+        out: list[nodes.Node] = []
+        if stored:
+            record = stored_figures.load(stored)
+            self.env.note_dependency(str(stored_figures.FIGURES / f"{stored}.json"))
+            doc = record["output"]
+            note = nodes.paragraph()
+            note += nodes.Text("Stored run (too slow for a documentation build), ")
+            note += nodes.literal(f"docs/figures/{stored}.json", f"docs/figures/{stored}.json")
+            note += nodes.Text(f", run {record['date']} (duav {record['duav_version']}): ")
+            out.append(note)
+            out.append(nodes.literal_block(record["command"], record["command"], language="sh"))
+        else:
+            argv = shlex.split(self.options["command"])
+            doc = json.loads(run_duav(argv))
+            text = "duav " + " ".join(argv)
+            out.append(nodes.literal_block(text, text, language="sh"))
+        cols = parse_columns(list(self.content))
+        pairs = rows_of(doc, self.options.get("rows", ""), self.options.get("where", ""))
+        body = [[cell(k, r, path, fmt) for _, path, fmt in cols] for k, r in pairs]
+        out.append(table_node([h for h, _, _ in cols], body))
+        return out
+
+
+class DuavFigure(SphinxDirective):
+    required_arguments = 0
+    option_spec: ClassVar[dict[str, Any]] = {"command": directives.unchanged_required,
+                                             "file": directives.unchanged_required, "alt": directives.unchanged}
+
+    def run(self) -> list[nodes.Node]:
+        argv = shlex.split(self.options["command"])
+        name = self.options["file"]
+        key = "-".join(a.strip("-").replace(",", "_") for a in argv)[:80]
+        out_dir = GENERATED / key
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        out_dir.mkdir(parents=True)
+        run_duav([*argv, "--plot", str(out_dir)])
+        if not (out_dir / name).is_file():
+            raise self.error(f"duav {' '.join(argv)} --plot wrote no {name}")
+        text = f"duav {' '.join(argv)} --plot DIR  # writes DIR/{name}"
+        rel = "/" + (out_dir / name).relative_to(DOCS).as_posix()
+        image = nodes.image(uri=rel, alt=self.options.get("alt", name))
+        self.env.images.add_file(self.env.docname, rel)  # the collector may already have run for this node
+        figure = nodes.figure("", image)
+        figure += nodes.caption("", "", nodes.literal(text, text))
+        return [figure]
+
+
+class DuavJsonKeys(SphinxDirective):
+    def run(self) -> list[nodes.Node]:
+        path = DOCS / "json-keys.toml"
+        self.env.note_dependency(str(path))
+        spec = tomllib.loads(path.read_text())
+        out: list[nodes.Node] = []
+        for command, entry in spec.items():
+            section = nodes.section(ids=[nodes.make_id(f"json-{command}")])
+            title = f"duav {command} --json"
+            section += nodes.title(title, "", nodes.literal(title, title))
+            section += nodes.paragraph("", entry["about"])
+            body = [[key, unit, meaning] for key, (unit, meaning) in entry["keys"].items()]
+            section += table_node(["key", "unit", "meaning"], body, literal=True)
+            out.append(section)
+        return out
+
+
+def setup(app: Sphinx) -> dict[str, Any]:
+    app.add_directive("duav-table", DuavTable)
+    app.add_directive("duav-figure", DuavFigure)
+    app.add_directive("duav-json-keys", DuavJsonKeys)
+    return {"version": "1", "parallel_read_safe": True, "parallel_write_safe": True}
