@@ -6,7 +6,8 @@
     page then says the command and the date it ran). ``:rows:`` is the dotted path of the list (or object) whose
     items are the rows (empty: the document itself, a list or one object); ``:where: key=value`` keeps some
     rows; each line of the body is one column, ``header = path :format``, the path dotted into the row
-    (``rmse.p95``; ``#`` the row's key when ``:rows:`` names an object), the format a Python format spec.
+    (``rmse.p95``; ``#`` the row's key when ``:rows:`` names an object, ``*`` the document itself), the format a
+    Python format spec. ``:python: module:attribute`` renders a table the code owns (dataclasses as their fields).
 
 ``duav-figure``
     A PNG written by a ``duav ... --plot DIR`` command at build time (``:command:`` without ``--plot``, ``:file:``
@@ -19,11 +20,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+import importlib
 import json
 import shlex
 import shutil
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 from typing import Any, ClassVar
@@ -32,12 +36,14 @@ import stored_figures
 from docutils import nodes
 from docutils.parsers.rst import directives
 from sphinx.application import Sphinx
+from sphinx.util import logging
 from sphinx.util.docutils import SphinxDirective
 
 DOCS = Path(__file__).resolve().parents[1]
 ROOT = DOCS.parent
 GENERATED = DOCS / "_generated"  # build products (PNGs); not committed
 
+logger = logging.getLogger(__name__)
 _runs: dict[tuple[str, ...], str] = {}  # one build runs each command once
 
 
@@ -45,11 +51,13 @@ def run_duav(argv: list[str]) -> str:
     """``duav ARGV``'s standard output (the build's own interpreter); a failing command fails the build."""
     key = tuple(argv)
     if key not in _runs:
+        t0 = time.monotonic()
         done = subprocess.run([sys.executable, "-m", "duav", *argv], cwd=ROOT, capture_output=True, text=True,
                               timeout=600)
         if done.returncode != 0:
             raise RuntimeError(f"duav {' '.join(argv)} exited {done.returncode}: {done.stderr[-1500:]}")
         _runs[key] = done.stdout
+        logger.verbose("duav %s: %.1f s", " ".join(argv), time.monotonic() - t0)
     return _runs[key]
 
 
@@ -62,7 +70,7 @@ def dig(doc: Any, path: str) -> Any:
 
 def rows_of(doc: Any, rows: str, where: str) -> list[tuple[str, Any]]:
     """(key, row) pairs: the items of the list at ``rows``, or the (name, value) pairs of the object there."""
-    at = dig(doc, rows)
+    at = dig(doc, "" if rows == "*" else rows)
     pairs = list(at.items()) if isinstance(at, dict) and rows else \
         [(str(i), r) for i, r in enumerate(at if isinstance(at, list) else [at])]
     for cond in filter(None, where.split(",")):
@@ -117,21 +125,37 @@ def table_node(headers: list[str], body: list[list[str]], literal: bool = False)
 class DuavTable(SphinxDirective):
     has_content = True
     option_spec: ClassVar[dict[str, Any]] = {"command": directives.unchanged, "stored": directives.unchanged,
-                                             "rows": directives.unchanged, "where": directives.unchanged}
+                                             "python": directives.unchanged, "rows": directives.unchanged,
+                                             "where": directives.unchanged}
 
     def run(self) -> list[nodes.Node]:
         stored = self.options.get("stored")
         out: list[nodes.Node] = []
-        if stored:
-            record = stored_figures.load(stored)
-            self.env.note_dependency(str(stored_figures.FIGURES / f"{stored}.json"))
-            doc = record["output"]
-            note = nodes.paragraph()
-            note += nodes.Text("Stored run (too slow for a documentation build), ")
-            note += nodes.literal(f"docs/figures/{stored}.json", f"docs/figures/{stored}.json")
-            note += nodes.Text(f", run {record['date']} (duav {record['duav_version']}): ")
-            out.append(note)
-            out.append(nodes.literal_block(record["command"], record["command"], language="sh"))
+        if stored:  # one stored run, or several (a comma list) whose rows are joined
+            names = [n.strip() for n in stored.split(",")]
+            missing = [n for n in names if not (stored_figures.FIGURES / f"{n}.json").is_file()]
+            if missing:
+                raise self.error(f"no stored run {', '.join(missing)}: python3 docs/_ext/stored_figures.py "
+                                 + " ".join(missing))
+            records = [stored_figures.load(n) for n in names]
+            docs_ = []
+            for name, record in zip(names, records, strict=True):
+                self.env.note_dependency(str(stored_figures.FIGURES / f"{name}.json"))
+                docs_.append(record["output"])
+                note = nodes.paragraph()
+                note += nodes.Text("Stored run (too slow for a documentation build), ")
+                note += nodes.literal(f"docs/figures/{name}.json", f"docs/figures/{name}.json")
+                note += nodes.Text(f", run {record['date']} (duav {record['duav_version']}):")
+                out.append(note)
+                out.append(nodes.literal_block(record["command"], record["command"], language="sh"))
+            doc = docs_[0] if len(docs_) == 1 else \
+                [row for d in docs_ for row in (d if isinstance(d, list) else [d])]
+        elif "python" in self.options:  # a table the code owns: module:attribute, dataclasses as their fields
+            module, _, attr = self.options["python"].partition(":")
+            obj = getattr(importlib.import_module(module), attr)
+            doc = json.loads(json.dumps(obj, default=lambda o: dataclasses.asdict(o)))
+            out.append(nodes.paragraph("", "", nodes.Text("From "), nodes.literal(attr, f"{module}.{attr}"),
+                                       nodes.Text(":")))
         else:
             argv = shlex.split(self.options["command"])
             doc = json.loads(run_duav(argv))
@@ -177,7 +201,7 @@ class DuavJsonKeys(SphinxDirective):
         out: list[nodes.Node] = []
         for command, entry in spec.items():
             section = nodes.section(ids=[nodes.make_id(f"json-{command}")])
-            title = f"duav {command} --json"
+            title = entry.get("title", f"duav {command} --json")
             section += nodes.title(title, "", nodes.literal(title, title))
             section += nodes.paragraph("", entry["about"])
             body = [[key, unit, meaning] for key, (unit, meaning) in entry["keys"].items()]

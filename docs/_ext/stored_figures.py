@@ -36,6 +36,7 @@ COMMANDS: dict[str, list[list[str]]] = {
          "--reference", "c", "--duration", "22", "--sysid", _SYSID, "--log", "{log}"],
         ["identify", "{log}", "--json"],
     ],
+    "bound": [["bound", "--plant", "realistic", "--law", "tde-preview,tde-ismc-smooth,tde-ismc", "--json"]],
     "bench": [["bench", "--ticks", "20000", "--realtime-s", "30", "--json"]],
     "bench-crossover": [["bench", "--crossover", "--json"]],
 }

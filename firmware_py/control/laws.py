@@ -25,7 +25,7 @@ first-order low-pass 1/(T s + 1), the usual filtered TDE. With ``tde_filter_s = 
 letter. The paper's "low pass filter 1/(s + 1)" (§4.1) is read as the plant's rudder lag (see ``hil.plant``);
 against that lag the unfiltered recursion of eq. (6) is an integrator of gain 1/L around a 1 s lag,
 T L s² + L s + 1: stable, but its pair at 31.6 rad/s has zeta = 0.015 (exact 1 ms loop without the sign
-term: |z| = 0.99952). The sign term, a relay of ±K_sigma/|K| = ±92.6 deg of rudder, drives that resonance
+term: abs(z) = 0.99952). The sign term, a relay of ±K_sigma/abs(K) = ±92.6 deg of rudder, drives that resonance
 (gain ≈ 1050) into a bounded limit cycle at 5.03 Hz with a rudder command amplitude of 1.24e5 deg, reached
 within about 10 s (describing function and simulation agree; the yaw carries ±7.9 deg of it). So the
 controller default is ``tde_filter_s = 1.0`` and ``duav sim --tde-filter 0`` shows the literal law.
@@ -243,7 +243,7 @@ class SmoothDesign:
     [samples], the rudder deflection limit delta_max [deg], the IMU noise (1 sigma) on yaw [deg] and yaw rate
     [deg/s], and the nominal K of eq. (1). Rule constants (each varied by a factor 0.6-1.6 in the design study,
     every target still met): the lag inversion T_delta/T_c, the time-scale separation lambda/omega_s of the
-    reaching loop and the surface, the margin |K| r_delta / rho of the reaching law. ``parameters`` applies the
+    reaching loop and the surface, the margin abs(K) r_delta / rho of the reaching law. ``parameters`` applies the
     rules; none of them reads a reference.
     """
 
@@ -292,7 +292,8 @@ class SmoothDesign:
 class _Smooth:
     """What both smooth laws share (steps S1, S3, S6, S8, S9; the module comment gives the reasoning).
 
-    Per step, in this order, for one rudder channel (L = dt, c = C_psi c):
+    Per step, in this order, for one rudder channel (L = dt, c = C_psi c)::
+
       S1  rudder model    delta_hat_k = delta_hat_{k-1} + a_delta (tau(t-L) - delta_hat_{k-1})
       S3  error filters   e_hat += L/2 (de_k + de_{k-1}) + a_psi (e_k - e_hat)    (complementary: rate and angle)
                           de_f = LP2_{T_omega}(de),  psi_d''_f = LP2_{T_omega}(psi_d'')
@@ -383,7 +384,8 @@ class _Smooth:
 class TdeIsmcSmooth(_Smooth):
     """tde-ismc-smooth: eqs. (3), (5), (6) made consistent with the rudder lag, with a continuous reaching term.
 
-    Besides S1, S3, S6, S8, S9 (``_Smooth``), per step:
+    Besides S1, S3, S6, S8, S9 (``_Smooth``), per step::
+
       S2  TDE on the deflection   Lambda = c psi''(t-L) - K (delta_hat_{k-d} + delta_hat_{k-d-1}) / 2   eq. (5) with
                                   the deflection that acted over the differenced interval instead of tau(t-L);
                                   Lambda_hat = LP2_{T_lambda}(Lambda)
@@ -424,7 +426,8 @@ class TdeIsmcSmooth(_Smooth):
 class SmcSmooth(_Smooth):
     """smc-smooth: eqs. (9), (10) with a continuous reaching term and the lag inversion.
 
-    Besides S1, S3, S6, S8, S9 (``_Smooth``), per step:
+    Besides S1, S3, S6, S8, S9 (``_Smooth``), per step::
+
       S5  surface             s = C c (de_f + K_s e_hat)                                               eq. (9)
       S7  demanded deflection delta_raw = K^-1 C^-1 [C c psi_d''_f - C Lambda + K_s C c de_f + nu(s)],
                               Lambda = Q c (psi_d' - de_f) + P c (psi_d - e_hat) (nominal model, filtered)  eq. (10)
@@ -465,7 +468,8 @@ class TdePreview(_Smooth):
     Tracking that starts with the reference (its sample 0) follows the entry from rest; starting anywhere else
     (the reference changed while tracking) it follows the orbit from that sample, the loops taking up the
     difference. Per step with a plan, at reference sample n = t / L (psi_p, psi_p', delta_p, tau_p: the plan at n,
-    its states taken d samples back, where the feedback comes from):
+    its states taken d samples back, where the feedback comes from)::
+
       S1  rudder model       as tde-ismc-smooth
       S2  TDE on the model   Lambda = c psi''(t-L) - K delta_bar - c (Q psi' + P psi): eq. (5) less what the
                              nominal model already explains (the plan uses Q and P); Lambda_hat = LP2_{T_lambda}

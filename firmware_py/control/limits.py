@@ -4,8 +4,8 @@ Each command is limited against the previous command *sent*, whatever came befor
 recovery from FAILSAFE, ARM -> TRACK, a tightened limit), in a fixed order, because the TDE law feeds back
 what was sent:
 
-1. rate limit        |tau_k - tau_{k-1}| <= rudder_rate_limit_deg_s * dt
-2. deflection limit  |tau| <= rudder_limit_deg (after the rate limit, so it holds even when the previous
+1. rate limit        abs(tau_k - tau_{k-1}) <= rudder_rate_limit_deg_s * dt
+2. deflection limit  abs(tau) <= rudder_limit_deg (after the rate limit, so it holds even when the previous
                      command lay outside a limit that was tightened since; with a previous command inside
                      the limit the two clips commute)
 3. wire resolution   tau rounded to the ``RUDDER_CMD`` quantum, as the CAN codec will, with the deflection
@@ -31,8 +31,8 @@ from firmware_py.control.quantise import quantise
 class RudderLimits:
     """Limits of the four rudder commands.
 
-    rudder_limit_deg: largest |tau| [deg] (inf: none).
-    rudder_rate_limit_deg_s: largest |d tau / dt| [deg/s] (inf: none).
+    rudder_limit_deg: largest abs(tau) [deg] (inf: none).
+    rudder_rate_limit_deg_s: largest abs(d tau / dt) [deg/s] (inf: none).
     rudder_resolution_deg: wire quantum [deg] (0: no quantisation).
     """
 

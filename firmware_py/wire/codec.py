@@ -10,7 +10,7 @@ Encoding (``Encoder``)
     and calls ``e2e_p02_protect(..., increment_counter=False)`` so the E2E
     library only computes the CRC.  Values are validated *before* packing: NaN,
     infinities and values outside the DBC ``[min, max]`` (same tolerance as
-    cantools, |scale|*1e-6) raise ``ValueError`` naming the signal and the
+    cantools, abs(scale)*1e-6) raise ``ValueError`` naming the signal and the
     range, and the counter is not consumed.  Saturation is the caller's job
     (the safety layer saturates rudders, status counters saturate at the
     sender).  Enumerations must have a ``VAL_`` entry; integer signals must be
@@ -318,7 +318,7 @@ class MessageSpec:
         return None
 
     def encode_problem(self, values: SignalValues) -> tuple[RejectReason, str] | None:
-        """``problem`` of values about to be sent: in range (NaN is not), integral where the scale is 1, a VAL_
+        """``problem`` of values about to be sent: in range (NaN is not), integral where the scale is 1, a ``VAL_``
         entry for an enumeration; the slow path only names what failed."""
         for name, lo, hi, integral, choices in self.encode_checks:
             v = values[name]

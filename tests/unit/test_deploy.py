@@ -272,12 +272,12 @@ def exposure(path: Path) -> tuple[float, int]:
     return float(found.group(1)), proc.returncode
 
 
-def test_exposure_stays_at_most_two_and_is_the_one_the_readme_records() -> None:
+def test_exposure_stays_at_most_two_and_is_the_one_the_deploy_page_records() -> None:
     _require(SYSTEMD_ANALYZE)
     score, status = exposure(UNIT)
     assert score <= EXPOSURE_LIMIT and status == 0, f"exposure {score} (limit {EXPOSURE_LIMIT}, exit {status})"
-    readme = (REPO / "README.md").read_text()
-    assert f"exposure level **{score}**" in readme, f"the README does not record the exposure level {score}"
+    page = (REPO / "docs" / "deploy.md").read_text()
+    assert f"exposure level **{score}**" in page, f"docs/deploy.md does not record the exposure level {score}"
 
 
 def test_exposure_check_sees_a_weaker_unit(tmp_path: Path) -> None:

@@ -90,10 +90,10 @@ def test_invalid_specs() -> None:
         ReferenceSpec("x", "trapezium", 1, 1, 0.6, 1, "")
 
 
-def test_readme_shows_the_reference_table_of_the_code() -> None:
+def test_the_docs_show_the_reference_table_of_the_code() -> None:
+    """One table, not typed twice out of step: the paper page renders REFERENCES itself at build time."""
     from pathlib import Path
 
-    from hil.report import references_table
-
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
-    assert references_table() in readme  # one table, not typed twice out of step
+    page = (Path(__file__).resolve().parents[2] / "docs" / "paper.md").read_text()
+    assert ":python: firmware_py.control.references:REFERENCES" in page
+    assert "| a | trapezium" not in page  # no hand-typed copy beside it

@@ -223,8 +223,8 @@ def test_literal_eq6_is_a_bounded_relay_limit_cycle_at_5_hz() -> None:
     spectrum = np.abs(np.fft.rfft(u[10000:] - u[10000:].mean()))
     f = np.fft.rfftfreq(10000, rec.dt_s)[int(np.argmax(spectrum))]
     assert 4.95 <= f <= 5.1, f
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
-    assert "growing amplitude" not in readme and "bounded, not growing" in readme
+    page = (Path(__file__).resolve().parents[2] / "docs" / "paper.md").read_text()
+    assert "growing amplitude" not in page and "bounded, not growing" in page
 
 
 # --- the representation chosen by the batch ----------------------------------------------------------------------
