@@ -73,8 +73,8 @@ def _output(section: dict, tmp_path: Path) -> object:
     argv = section["check"].split()
     if "{log}" in argv:  # a recording to score: a short lockstep run of its own
         log = tmp_path / "run.log"
-        subprocess.run([sys.executable, "-m", "duav", "hil", "--interface", "virtual", "--lockstep", "--law", "smc", "--duration",
-                        "0.2", "--log", str(log)], check=True, capture_output=True, cwd=ROOT, timeout=300)
+        subprocess.run([sys.executable, "-m", "duav", "hil", "--interface", "virtual", "--lockstep", "--law", "smc",
+                        "--duration", "0.2", "--log", str(log)], check=True, capture_output=True, cwd=ROOT, timeout=300)
         argv = [str(log) if a == "{log}" else a for a in argv]
     out = subprocess.run([sys.executable, "-m", "duav", *argv], capture_output=True, text=True, cwd=ROOT,
                          timeout=600)
