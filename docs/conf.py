@@ -42,7 +42,8 @@ suppress_warnings: list[str] = []
 
 html_theme = "furo"
 html_title = f"duav {release}"
-html_static_path: list[str] = []
+html_static_path = ["_static"]
+html_css_files = ["duav.css"]
 
 autodoc_typehints = "description"
 autodoc_member_order = "bysource"
