@@ -28,7 +28,6 @@ extensions = [
     "sphinx.ext.mathjax",
     "sphinxarg.ext",
     "sphinxcontrib.programoutput",
-    "sphinx-mathjax-offline",  # MathJax 3 copied into _static: the equations render without a network
     "duav_docs",
 ]
 
@@ -50,3 +49,6 @@ autodoc_member_order = "bysource"
 autodoc_default_options = {"members": True, "show-inheritance": True}
 
 programoutput_use_ansi = False
+# MathJax 3 from the sphinx-mathjax-offline package, copied into the site by duav_docs (the package's own extension
+# does the same copy but does not declare itself safe for a parallel build): the equations render without a network
+mathjax_path = "mathjax/tex-chtml.js"

@@ -158,8 +158,9 @@ def build_docs(source: Path = DOCS, html: Path = DOCS_HTML) -> int:
     """``sphinx-build -W --keep-going`` of ``source`` into ``html``, the environment fresh (``-E``: every figure the
     build step runs comes from this checkout's code); its exit code (a warning is an error)."""
     doctrees = html.parent / f"{html.name}.doctrees"
-    cmd = [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-E", "-q", "-b", "html", "-d", str(doctrees),
-           str(source), str(html)]
+    # -j auto: the pages read in parallel, so the commands they run share the CPUs
+    cmd = [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-E", "-q", "-j", "auto", "-b", "html",
+           "-d", str(doctrees), str(source), str(html)]
     return subprocess.run(cmd, cwd=ROOT).returncode
 
 

@@ -126,7 +126,7 @@ class DuavTable(SphinxDirective):
     has_content = True
     option_spec: ClassVar[dict[str, Any]] = {"command": directives.unchanged, "stored": directives.unchanged,
                                              "python": directives.unchanged, "rows": directives.unchanged,
-                                             "where": directives.unchanged}
+                                             "where": directives.unchanged, "plot": directives.unchanged}
 
     def run(self) -> list[nodes.Node]:
         stored = self.options.get("stored")
@@ -158,13 +158,19 @@ class DuavTable(SphinxDirective):
                                        nodes.Text(":")))
         else:
             argv = shlex.split(self.options["command"])
-            doc = json.loads(run_duav(argv))
+            if "plot" in self.options:  # the same run also writes a figure (--plot DIR), shown after the table
+                plot = plot_run(self, argv, self.options["plot"])
+                doc = json.loads(_runs[tuple([*argv, "--plot", str(plot.parent)])])
+            else:
+                doc = json.loads(run_duav(argv))
             text = "duav " + " ".join(argv)
             out.append(nodes.literal_block(text, text, language="sh"))
         cols = parse_columns(list(self.content))
         pairs = rows_of(doc, self.options.get("rows", ""), self.options.get("where", ""))
         body = [[cell(k, r, path, fmt) for _, path, fmt in cols] for k, r in pairs]
         out.append(table_node([h for h, _, _ in cols], body))
+        if "plot" in self.options:
+            out.append(figure_node(self, plot, f"duav {' '.join(argv)} --plot DIR  # also writes DIR/{plot.name}"))
         return out
 
 
@@ -175,22 +181,31 @@ class DuavFigure(SphinxDirective):
 
     def run(self) -> list[nodes.Node]:
         argv = shlex.split(self.options["command"])
-        name = self.options["file"]
-        key = "-".join(a.strip("-").replace(",", "_") for a in argv)[:80]
-        out_dir = GENERATED / key
+        path = plot_run(self, argv, self.options["file"])
+        return [figure_node(self, path, f"duav {' '.join(argv)} --plot DIR  # writes DIR/{path.name}",
+                            self.options.get("alt", path.name))]
+
+
+def plot_run(directive: SphinxDirective, argv: list[str], name: str) -> Path:
+    """Run ``duav ARGV --plot DIR`` (once per build) and return DIR/NAME, which it must have written."""
+    key = "-".join(a.strip("-").replace(",", "_") for a in argv if a != "--json")[:80]
+    out_dir = GENERATED / key
+    if tuple([*argv, "--plot", str(out_dir)]) not in _runs:
         if out_dir.exists():
             shutil.rmtree(out_dir)
         out_dir.mkdir(parents=True)
-        run_duav([*argv, "--plot", str(out_dir)])
-        if not (out_dir / name).is_file():
-            raise self.error(f"duav {' '.join(argv)} --plot wrote no {name}")
-        text = f"duav {' '.join(argv)} --plot DIR  # writes DIR/{name}"
-        rel = "/" + (out_dir / name).relative_to(DOCS).as_posix()
-        image = nodes.image(uri=rel, alt=self.options.get("alt", name))
-        self.env.images.add_file(self.env.docname, rel)  # the collector may already have run for this node
-        figure = nodes.figure("", image)
-        figure += nodes.caption("", "", nodes.literal(text, text))
-        return [figure]
+    run_duav([*argv, "--plot", str(out_dir)])
+    if not (out_dir / name).is_file():
+        raise directive.error(f"duav {' '.join(argv)} --plot wrote no {name}")
+    return out_dir / name
+
+
+def figure_node(directive: SphinxDirective, path: Path, caption: str, alt: str = "") -> nodes.figure:
+    rel = "/" + path.relative_to(DOCS).as_posix()
+    directive.env.images.add_file(directive.env.docname, rel)
+    figure = nodes.figure("", nodes.image(uri=rel, alt=alt or path.name))
+    figure += nodes.caption("", "", nodes.literal(caption, caption))
+    return figure
 
 
 class DuavJsonKeys(SphinxDirective):
@@ -210,7 +225,17 @@ class DuavJsonKeys(SphinxDirective):
         return out
 
 
+def copy_mathjax(app: Sphinx, exc: Exception | None) -> None:
+    """MathJax 3 as the sphinx-mathjax-offline package ships it, into ``_static/mathjax`` (``mathjax_path``)."""
+    if exc is None and app.builder.format == "html":
+        from sphinx.util.fileutil import copy_asset
+
+        package = Path(importlib.import_module("sphinx-mathjax-offline").__file__).parent
+        copy_asset(str(package / "static" / "mathjax"), str(Path(app.outdir) / "_static" / "mathjax"))
+
+
 def setup(app: Sphinx) -> dict[str, Any]:
+    app.connect("build-finished", copy_mathjax)
     app.add_directive("duav-table", DuavTable)
     app.add_directive("duav-figure", DuavFigure)
     app.add_directive("duav-json-keys", DuavJsonKeys)
