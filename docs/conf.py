@@ -52,3 +52,6 @@ programoutput_use_ansi = False
 # MathJax 3 from the sphinx-mathjax-offline package, copied into the site by duav_docs (the package's own extension
 # does the same copy but does not declare itself safe for a parallel build): the equations render without a network
 mathjax_path = "mathjax/tex-chtml.js"
+
+# the help texts name flags (--channel): no typographic dashes or quotes
+smartquotes = False
