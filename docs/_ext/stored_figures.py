@@ -30,7 +30,8 @@ _SYSID = "chirp:amplitude_deg=5,f_start_hz=0.05,f_end_hz=5,duration_s=20,start_s
 COMMANDS: dict[str, list[list[str]]] = {
     **{f"robustness-seed{s}": [[*_ROBUSTNESS, "--seed", str(s)]] for s in range(5)},
     **{f"preview-robustness-seed{s}": [[*_PREVIEW_ROBUSTNESS, "--seed", str(s)]] for s in range(5)},
-    "identify-montecarlo": [["identify", "--monte-carlo", "50", "--seed", "0", "--json"]],
+    # the full acceptance is --monte-carlo 50; the stored run is a smaller one of the same campaign
+    "identify-montecarlo": [["identify", "--monte-carlo", "5", "--seed", "0", "--json"]],
     "identify-lockstep": [
         ["hil", "--interface", "virtual", "--lockstep", "--plant", "realistic", "--law", "tde-ismc-smooth",
          "--reference", "c", "--duration", "22", "--sysid", _SYSID, "--log", "{log}"],
