@@ -28,9 +28,10 @@ KEYS = tomllib.loads((DOCS / "json-keys.toml").read_text())
 def _tiny_site(tmp_path: Path, page: str) -> Path:
     """The site's own conf.py and extensions around one page: what the test command's build sees of a page."""
     src = tmp_path / "docs"
-    src.mkdir()
+    src.mkdir(parents=True)
     shutil.copy(DOCS / "conf.py", src)
-    shutil.copytree(DOCS / "_ext", src / "_ext", ignore=shutil.ignore_patterns("__pycache__"))
+    for part in ("_ext", "_static"):
+        shutil.copytree(DOCS / part, src / part, ignore=shutil.ignore_patterns("__pycache__"))
     (src / "index.md").write_text("# index\n\n```{toctree}\nother\n```\n\n" + page)
     (src / "other.md").write_text("# other\n\n(a-label)=\n## A section\n")
     return src
