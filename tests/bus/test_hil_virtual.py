@@ -128,7 +128,8 @@ def test_duav_hil_runs_the_paper_law_beside_the_smooth_one(tmp_path: Path) -> No
 def test_duav_hil_and_duav_sim_wire_of_the_same_run_print_the_same_figures_under_the_same_keys() -> None:
     """One name per quantity (issue 28): every key the two ``--json`` documents share means the same thing, so the
     lockstep run on the bus and ``duav sim --wire`` of it give the same value under it; the error of the yaw the IMU
-    reports is ``*_measured`` in both, and the bare ``rmse`` (the true yaw, which never crosses the bus) is sim's alone."""
+    reports is ``*_measured`` in both, and the bare ``rmse`` (the true yaw, which never crosses the bus) is sim's
+    alone."""
     run = ["--law", "tde-ismc-smooth", "--reference", "c", "--duration", "0.5", "--plant", "realistic", "--json"]
 
     def duav(*argv: str) -> dict:
