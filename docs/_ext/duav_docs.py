@@ -85,6 +85,8 @@ def cell(key: str, row: Any, path: str, fmt: str) -> str:
         return "-"
     if isinstance(value, bool):
         return "yes" if value else "no"
+    if isinstance(value, list):  # e.g. the controller states seen, in order
+        return " → ".join(map(str, value))
     return format(value, fmt) if fmt else str(value)
 
 

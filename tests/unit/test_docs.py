@@ -141,9 +141,9 @@ def test_every_stored_run_is_the_command_its_page_names_and_holds_every_figure_t
             for key, row in pairs:  # every cell the page renders is a value of the stored --json
                 for header, path, fmt in columns:
                     value = key if path == "#" else duav_docs.dig(row, path)
-                    assert duav_docs.cell(key, row, path, fmt) == ("-" if value is None else
-                                                                   ("yes" if value else "no") if isinstance(value, bool)
-                                                                   else format(value, fmt)), (page, name, header)
+                    want = ("-" if value is None else ("yes" if value else "no") if isinstance(value, bool)
+                            else " → ".join(map(str, value)) if isinstance(value, list) else format(value, fmt))
+                    assert duav_docs.cell(key, row, path, fmt) == want, (page, name, header)
 
 
 def test_the_stored_robustness_figures_are_what_the_command_prints_now() -> None:
