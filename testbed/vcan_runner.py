@@ -1,15 +1,16 @@
-"""Run a command where a real SocketCAN ``vcan0`` exists: natively, or inside one virtme-ng VM.
+"""Run a command where a real SocketCAN ``vcan0`` exists: natively, or inside one guest kernel.
 
 Most CI machines and many containers run a Linux kernel without SocketCAN (creating an
 ``AF_CAN`` socket fails with errno 97, ``ip link add type vcan`` says "Unknown device type"),
-and they have no usable KVM.  A real ``vcan0`` is still reachable: virtme-ng (``vng``) boots
-Debian's distribution kernel under qemu in pure emulation (TCG).  The guest shares the host's
-filesystem over 9p (read-only, plus the ``--rwdir`` directories writable), so the host's Python,
-its site-packages and the checkout are all visible without building an image.  Inside the
-guest ``modprobe vcan`` works and the command runs next to a real ``vcan0``.
+and they have no usable KVM.  A real ``vcan0`` is still reachable in a guest kernel, tried in this order:
 
-The VM path costs about 17-20 s of boot, and Python runs 17-27x slower in the guest, so the
-intended use is to wrap a whole test session in ONE boot::
+- ``uml``: User-mode Linux (Debian's ``user-mode-linux``), the kernel as an ordinary process whose root is the
+  host's filesystem through hostfs.  It boots in about 2 s, runs the guest's code at native speed (system calls
+  are the slow part) and sustains real time at ``REALTIME_RATE_HZ["uml"]``.
+- ``qemu``: virtme-ng (``vng``) boots Debian's distribution kernel under qemu in pure emulation (TCG), the host's
+  filesystem shared over 9p; about 20 s of boot, Python 17-27x slower.  The fallback where UML does not boot.
+
+Either way ONE boot wraps the whole command, e.g. a whole test session::
 
     python -m testbed.vcan_runner -- python -m pytest -m vcan
 
@@ -50,6 +51,19 @@ RUNNER_FAILURE = 125
 #: Debian packages the VM path needs (qemu, a distribution kernel with modules, busybox for
 #: the initramfs, can-utils for cansend/candump inside the guest).
 APT_PACKAGES = ("qemu-system-x86", "linux-image-amd64", "busybox-static", "can-utils")
+#: Debian packages the User-mode Linux path needs (the kernel and its modules; busybox's ``poweroff -f`` ends
+#: the guest, whose PID 1 is a shell script; can-utils for cansend/candump).
+UML_APT_PACKAGES = ("user-mode-linux", "busybox-static", "can-utils")
+UML_MODULES_ROOT = Path("/usr/lib/uml/modules")
+#: the CAN modules of the UML kernel, in load order (vcan needs can-dev's symbols), relative to ``<version>/kernel``
+UML_MODULES = ("net/can/can.ko", "net/can/can-raw.ko", "drivers/net/can/dev/can-dev.ko", "drivers/net/can/vcan.ko")
+UML_MEMORY = "3G"
+#: seconds the UML guest may take to reach its init script before the runner falls back to qemu
+UML_BOOT_TIMEOUT_S = 120.0
+#: the guest kinds, best first, and the real-time rate [Hz] of a controller-plant pair each sustains cleanly
+#: (measured: docs/ci-guests.md); native is the controller's own rate
+GUESTS = ("uml", "qemu")
+REALTIME_RATE_HZ = {"native": 1000.0, "uml": 100.0, "qemu": 50.0}
 VM_CPUS = 2
 VM_MEMORY = "2G"
 #: txqueuelen of vcan0 in frames; the default 10 gives ENOBUFS bursts at 1 kHz.
@@ -57,6 +71,8 @@ TXQUEUELEN = 1000
 #: Line the guest script prints to stderr first; the runner swallows it and reports boot time.
 GUEST_UP_MARKER = "@@duav-vcan-runner: guest up@@"
 VM_SCRATCH_ROOT = Path("/tmp")
+#: where the UML guest's init script, rc file and control sockets live: the guest mounts its own tmpfs on /tmp
+UML_SCRATCH_ROOT = Path("/var/tmp")
 #: TMPDIR inside the guest: a guest-local tmpfs.  The shared /tmp is 9p, where operations on
 #: unlinked-but-open files fail with ENOENT (breaks tempfile.TemporaryFile, pytest capture).
 GUEST_TMPDIR = "/run/duav-tmp"
@@ -284,6 +300,39 @@ def ensure_vm_tooling() -> VmTooling:
     return VmTooling(vng=vng, kernel=kernel)
 
 
+@dataclass(frozen=True)
+class UmlTooling:
+    """Paths the User-mode Linux path needs: the ``linux.uml`` kernel and its CAN modules, in load order."""
+
+    kernel: Path
+    modules: tuple[Path, ...]
+
+
+def find_uml(modules_root: Path = UML_MODULES_ROOT) -> UmlTooling | None:
+    """The ``linux.uml`` on PATH and the newest module tree holding every one of ``UML_MODULES``, or None."""
+    found = shutil.which("linux.uml")
+    if found is None:
+        return None
+    trees = [d / "kernel" for d in modules_root.glob("*") if all((d / "kernel" / m).is_file() for m in UML_MODULES)]
+    if not trees:
+        return None
+    newest = max(trees, key=lambda d: _version_key(d.parent.name))
+    return UmlTooling(kernel=Path(found), modules=tuple(newest / m for m in UML_MODULES))
+
+
+def ensure_uml_tooling() -> UmlTooling:
+    """Install ``UML_APT_PACKAGES`` if missing (apt) and return the UML paths; quick when all is there."""
+    missing = [pkg for pkg, present in zip(UML_APT_PACKAGES, (
+        find_uml() is not None, _busybox_present(), bool(shutil.which("cansend") and shutil.which("candump"))),
+        strict=True) if not present]
+    if missing:
+        _apt_install(missing)
+    tools = find_uml()
+    if tools is None:
+        raise RunnerError(f"no linux.uml with the CAN modules {', '.join(UML_MODULES)} under {UML_MODULES_ROOT}")
+    return tools
+
+
 # --------------------------------------------------------------------------- guest script
 
 
@@ -293,13 +342,14 @@ def _prepend_path(first: str, path: str) -> str:
     return os.pathsep.join([first, *rest])
 
 
-def guest_env(env: Mapping[str, str] | None = None, host: Mapping[str, str] | None = None) -> dict[str, str]:
+def guest_env(env: Mapping[str, str] | None = None, host: Mapping[str, str] | None = None,
+              where: str = "qemu") -> dict[str, str]:
     """Environment exported in the guest: host PATH (interpreter bin first), HOME, PYTHONPATH, env.
 
     ``host`` defaults to ``os.environ``.  Also sets ``PYTHONUNBUFFERED=1`` (guest stdout is a
-    virtio port, not a tty, so Python would otherwise block-buffer and the stream would not be
-    live), ``TMPDIR`` = GUEST_TMPDIR (unless ``env`` overrides it), ``DUAV_VCAN_WHERE=vm`` and
-    ``DUAV_IN_VM=1``.
+    virtio port or a console, so Python would otherwise block-buffer and the stream would not be
+    live), ``TMPDIR`` = GUEST_TMPDIR under qemu, /tmp (the guest's tmpfs) under uml (unless ``env`` overrides it),
+    ``DUAV_VCAN_WHERE`` = ``where`` (the guest kind) and ``DUAV_IN_VM=1``.
     """
     host = os.environ if host is None else host
     out = {"PATH": _prepend_path(str(Path(sys.executable).parent), host.get("PATH", "/usr/bin:/bin"))}
@@ -307,9 +357,9 @@ def guest_env(env: Mapping[str, str] | None = None, host: Mapping[str, str] | No
         if host.get(key):
             out[key] = host[key]
     out["PYTHONUNBUFFERED"] = "1"
-    out["TMPDIR"] = GUEST_TMPDIR
+    out["TMPDIR"] = GUEST_TMPDIR if where == "qemu" else "/tmp"
     out.update(env or {})
-    out.update({"DUAV_VCAN_WHERE": "vm", "DUAV_IN_VM": "1"})
+    out.update({"DUAV_VCAN_WHERE": where, "DUAV_IN_VM": "1"})
     return out
 
 
@@ -322,39 +372,85 @@ def _command_text(cmd: Sequence[str] | str) -> str:
     return shlex.join(cmd)
 
 
+def _vcan_links_setup() -> str:
+    """Shell text creating vcan0 and vcan1, up, with txqueuelen TXQUEUELEN (the driver is loaded already)."""
+    return " && ".join(
+        f"ip link add dev {ch} type vcan && ip link set up {ch} && ip link set {ch} txqueuelen {TXQUEUELEN}"
+        for ch in (CHANNEL, SECOND_CHANNEL))
+
+
+def _script_body(cmd: Sequence[str] | str, *, cwd: Path, env: Mapping[str, str], rc_file: Path,
+                 setup: str) -> list[str]:
+    """The guest script's lines shared by both guests: vcan setup, cd, export env, run, record rc in ``$rc``."""
+    bad = [k for k in env if not _ENV_KEY.fullmatch(k)]
+    if bad:
+        raise RunnerError(f"invalid environment variable names: {bad}")
+    rc = shlex.quote(str(rc_file))
+    return [
+        f"echo {shlex.quote(GUEST_UP_MARKER)} >&2",
+        f"if ! {{ {setup}; }}; then",
+        f"  echo '[vcan_runner] guest: vcan0 setup failed' >&2; echo {RUNNER_FAILURE} > {rc}",
+        f"  rc={RUNNER_FAILURE}",
+        f"elif ! cd {shlex.quote(str(cwd))}; then",
+        f"  echo {RUNNER_FAILURE} > {rc}; rc={RUNNER_FAILURE}",
+        "else",
+        *(f"  export {k}={shlex.quote(v)}" for k, v in env.items()),
+        '  if [ -n "${TMPDIR:-}" ]; then mkdir -p "$TMPDIR"; fi',
+        "  (",
+        _command_text(cmd),
+        "  ) </dev/null",
+        "  rc=$?",
+        f'  echo "$rc" > {rc}',
+        "fi",
+    ]
+
+
 def build_guest_script(
     cmd: Sequence[str] | str, *, cwd: Path, env: Mapping[str, str], rc_file: Path
 ) -> str:
-    """Return the /bin/sh script run in the guest: set up vcan0 and vcan1, cd, export env, run, record rc.
+    """Return the /bin/sh script run in the qemu guest: set up vcan0 and vcan1, cd, export env, run, record rc.
 
     The command runs in a subshell with stdin from /dev/null, so ``exit N`` in a string command
     still reaches the rc bookkeeping.  Its exit code is written to ``rc_file`` and used as the
     script's own exit code.  vcan setup failures exit with RUNNER_FAILURE.
     """
-    bad = [k for k in env if not _ENV_KEY.fullmatch(k)]
-    if bad:
-        raise RunnerError(f"invalid environment variable names: {bad}")
-    rc = shlex.quote(str(rc_file))
-    setup = "modprobe vcan" + "".join(
-        f" && ip link add dev {ch} type vcan && ip link set up {ch} && ip link set {ch} txqueuelen {TXQUEUELEN}"
-        for ch in (CHANNEL, SECOND_CHANNEL))
-    lines = [
-        f"echo {shlex.quote(GUEST_UP_MARKER)} >&2",
-        f"if ! {{ {setup}; }}; then",
-        f"  echo '[vcan_runner] guest: vcan0 setup failed' >&2; echo {RUNNER_FAILURE} > {rc}",
-        f"  exit {RUNNER_FAILURE}",
-        "fi",
-        f"cd {shlex.quote(str(cwd))} || {{ echo {RUNNER_FAILURE} > {rc}; exit {RUNNER_FAILURE}; }}",
-        *(f"export {k}={shlex.quote(v)}" for k, v in env.items()),
-        'if [ -n "${TMPDIR:-}" ]; then mkdir -p "$TMPDIR"; fi',
-        "(",
-        _command_text(cmd),
-        ") </dev/null",
-        "rc=$?",
-        f'echo "$rc" > {rc}',
-        'exit "$rc"',
+    body = _script_body(cmd, cwd=cwd, env=env, rc_file=rc_file, setup=f"modprobe vcan && {_vcan_links_setup()}")
+    return "\n".join([*body, 'exit "$rc"']) + "\n"
+
+
+def build_uml_init(
+    cmd: Sequence[str] | str, *, cwd: Path, env: Mapping[str, str], rc_file: Path, modules: Sequence[Path]
+) -> str:
+    """Return the /bin/sh script that is PID 1 of the UML guest (root: the host's filesystem through hostfs).
+
+    It mounts /proc, /sys, /dev (devtmpfs), /dev/shm and /tmp (tmpfs, the guest's own), sends stderr to the
+    second console (the host's stderr), loads ``modules`` (the CAN modules, in order) and then does what the
+    qemu script does (``build_guest_script``).  It ends the guest with ``busybox poweroff -f``: PID 1 must never
+    exit.  The command's exit code reaches the host through ``rc_file``, a host file.
+    """
+    insmod = " && ".join(f"insmod {shlex.quote(str(m))}" for m in modules)
+    body = _script_body(cmd, cwd=cwd, env=env, rc_file=rc_file, setup=f"{insmod} && {_vcan_links_setup()}")
+    prologue = [
+        "#!/bin/sh",
+        "export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
+        "exec 2>/dev/tty1",  # con1: the host's stderr (con0, the console, is its stdout)
+        "stty -onlcr </dev/console 2>/dev/null; stty -onlcr </dev/tty1 2>/dev/null",  # no CR before each LF
+        "mount -t proc proc /proc; mount -t sysfs sysfs /sys",
+        "mountpoint -q /dev || mount -t devtmpfs devtmpfs /dev",
+        "mkdir -p /dev/shm && mount -t tmpfs tmpfs /dev/shm; mount -t tmpfs tmpfs /tmp",
     ]
-    return "\n".join(lines) + "\n"
+    return "\n".join([*prologue, *body, "sync", "exec busybox poweroff -f"]) + "\n"
+
+
+def build_uml_argv(tools: UmlTooling, init: Path, scratch: Path) -> list[str]:
+    """Return the argv of ``linux.uml`` booting the host's filesystem (hostfs, read-write) with ``init`` as PID 1.
+
+    Console 0 is the host's stdout, console 1 its stderr, no other terminals; the kernel's own messages stay
+    off the console below errors (``loglevel=3``); UML's control files go to ``scratch``.
+    """
+    return [str(tools.kernel), f"mem={UML_MEMORY}", "rootfstype=hostfs", "rootflags=/", "rw", "loglevel=3",
+            f"uml_dir={scratch}", "umid=duav-vcan", "con=null", "con0=null,fd:1", "con1=null,fd:2",
+            "ssl=null", f"init={init}"]
 
 
 def _dedupe_dirs(dirs: Sequence[Path]) -> list[Path]:
@@ -384,11 +480,13 @@ def build_vng_argv(vng: Path, kernel: Path, script: Path, rwdirs: Sequence[Path]
 # --------------------------------------------------------------------------- process plumbing
 
 
-def _pump(src: IO[bytes], dst: IO[bytes], on_marker: threading.Event | None) -> None:
+def _pump(src: IO[bytes], dst: IO[bytes], on_marker: threading.Event | None,
+          held: list[bytes] | None = None) -> None:
     """Copy ``src`` to ``dst`` chunk by chunk (live); swallow the guest-up marker line if asked.
 
-    Until the marker is seen, only complete lines are forwarded (so the marker can be matched);
-    afterwards bytes are copied as they come.
+    Until the marker is seen, only complete lines are forwarded (so the marker can be matched), or kept in
+    ``held`` instead where given (a guest's boot chatter, shown only if it does not boot); afterwards bytes are
+    copied as they come.
     """
     marker = GUEST_UP_MARKER.encode()
     pending = b""
@@ -401,6 +499,8 @@ def _pump(src: IO[bytes], dst: IO[bytes], on_marker: threading.Event | None) -> 
             for line in lines:
                 if not on_marker.is_set() and line.rstrip(b"\r") == marker:
                     on_marker.set()
+                elif held is not None and not on_marker.is_set():
+                    held.append(line)
                 else:
                     dst.write(line + b"\n")
             if on_marker.is_set():
@@ -463,7 +563,7 @@ def _wait(proc: subprocess.Popen[bytes], timeout_s: float, what: str) -> int:
 def _run_native(cmd: Sequence[str] | str, cwd: Path, timeout_s: float, env: Mapping[str, str]) -> int:
     """Run ``cmd`` on the host (vcan0 is up); return its exit code."""
     full_env = {**os.environ, **env, "DUAV_VCAN_WHERE": "native"}
-    _log(f"vcan0 is native; running in {cwd}")
+    _log(f"vcan0 is native, real time at {REALTIME_RATE_HZ['native']:g} Hz; running in {cwd}")
     proc = subprocess.Popen(
         cmd, cwd=cwd, env=full_env, shell=isinstance(cmd, str), start_new_session=True
     )
@@ -478,37 +578,52 @@ def _read_rc(rc_file: Path) -> int | None:
         return None
 
 
-def _boot_vm(argv: list[str], cwd: Path, timeout_s: float, vng_dir: Path) -> int:
-    """Run vng with piped output forwarded live; report boot time; return vng's exit code."""
-    env = {**os.environ, "PATH": _prepend_path(str(vng_dir), os.environ.get("PATH", ""))}
-    _log("booting VM (about 20 s)…")
+def _boot_guest(argv: list[str], cwd: Path, timeout_s: float, env: Mapping[str, str], kind: str,
+                boot_timeout_s: float | None = None, hold_boot_output: bool = False) -> tuple[int, bool]:
+    """Run a guest's host process with its output forwarded live; report the boot time.
+
+    ``hold_boot_output``: the host process's stderr before the guest's script starts is shown only if the script
+    never starts.
+    Returns its exit code and whether the guest script started (its marker was seen).  With ``boot_timeout_s``
+    a guest that has not reached its script by then is killed (the caller falls back to another guest).
+    """
+    _log(f"booting the {kind} guest…")
     t0 = time.monotonic()
     proc = subprocess.Popen(
         argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, start_new_session=True,
     )
     up = threading.Event()
+    held: list[bytes] | None = [] if hold_boot_output else None
     pumps = [
         threading.Thread(target=_pump, args=(proc.stdout, sys.stdout.buffer, None), daemon=True),
-        threading.Thread(target=_pump, args=(proc.stderr, sys.stderr.buffer, up), daemon=True),
+        threading.Thread(target=_pump, args=(proc.stderr, sys.stderr.buffer, up, held), daemon=True),
     ]
     for t in pumps:
         t.start()
-    threading.Thread(target=_report_boot, args=(up, t0, proc), daemon=True).start()
+    threading.Thread(target=_report_boot, args=(up, t0, proc, kind, boot_timeout_s), daemon=True).start()
     try:
-        return _wait(proc, timeout_s, "VM (vng)")
+        return _wait(proc, timeout_s, f"the {kind} guest"), up.is_set()
     finally:
         for t in pumps:
             t.join(timeout=5.0)
-        _log(f"VM finished after {time.monotonic() - t0:.1f} s")
+        if held and not up.is_set():
+            sys.stderr.buffer.write(b"".join(line + b"\n" for line in held))
+        _log(f"the {kind} guest finished after {time.monotonic() - t0:.1f} s")
 
 
-def _report_boot(up: threading.Event, t0: float, proc: subprocess.Popen[bytes]) -> None:
-    """Log the boot time once the guest script signals it is up."""
+def _report_boot(up: threading.Event, t0: float, proc: subprocess.Popen[bytes], kind: str,
+                 boot_timeout_s: float | None) -> None:
+    """Log the boot time once the guest script signals it is up; kill a guest not up within ``boot_timeout_s``."""
     while not up.wait(0.2):
         if proc.poll() is not None:
             return
-    _log(f"VM booted in {time.monotonic() - t0:.1f} s; running the command in the guest")
+        if boot_timeout_s is not None and time.monotonic() - t0 > boot_timeout_s:
+            _log(f"the {kind} guest did not reach its script within {boot_timeout_s:.0f} s: killing it")
+            _kill_group(proc)
+            return
+    _log(f"{kind} guest booted in {time.monotonic() - t0:.1f} s, real time at {REALTIME_RATE_HZ[kind]:g} Hz; "
+         "running the command in the guest")
 
 
 def _precompile(cwd: Path) -> None:
@@ -523,7 +638,7 @@ def _precompile(cwd: Path) -> None:
 def _run_vm(
     cmd: Sequence[str] | str, cwd: Path, timeout_s: float, env: Mapping[str, str], rwdirs: Sequence[Path]
 ) -> int:
-    """Run ``cmd`` inside one virtme-ng boot; return the command's exit code (125 on VM failure)."""
+    """Run ``cmd`` inside one virtme-ng boot (qemu TCG); return the command's exit code (125 on VM failure)."""
     tools = ensure_vm_tooling()
     _precompile(cwd)
     with tempfile.TemporaryDirectory(prefix="duav-vcan-", dir=VM_SCRATCH_ROOT) as tmp:
@@ -535,12 +650,41 @@ def _run_vm(
                 _log(f"ignoring rwdir {d}: not a directory")
         dirs = [cwd, VM_SCRATCH_ROOT, *(d for d in rwdirs if d.is_dir())]
         argv = build_vng_argv(tools.vng, tools.kernel, script, dirs)
-        vng_rc = _boot_vm(argv, cwd, timeout_s, tools.vng.parent)
+        vng_env = {**os.environ, "PATH": _prepend_path(str(tools.vng.parent), os.environ.get("PATH", ""))}
+        vng_rc, _ = _boot_guest(argv, cwd, timeout_s, vng_env, "qemu")
         rc = _read_rc(rc_file)
     if rc is None:
         raise RunnerError(f"VM ended before the command finished (vng exit code {vng_rc})")
     if rc != vng_rc:
         _log(f"note: vng exit code {vng_rc} differs from the command's {rc}; using {rc}")
+    return rc
+
+
+class GuestDidNotBoot(RunnerError):
+    """A guest that never reached its script (the command did not start): the next guest may be tried."""
+
+
+def _run_uml(cmd: Sequence[str] | str, cwd: Path, timeout_s: float, env: Mapping[str, str]) -> int:
+    """Run ``cmd`` inside one User-mode Linux boot; return the command's exit code.
+
+    Raises GuestDidNotBoot if the guest never reached its init script, RunnerError if it died after.
+    """
+    tools = ensure_uml_tooling()
+    _precompile(cwd)
+    # not under /tmp: the guest mounts its own tmpfs there
+    with tempfile.TemporaryDirectory(prefix="duav-uml-", dir=UML_SCRATCH_ROOT) as tmp:
+        scratch = Path(tmp)
+        rc_file, init = scratch / "rc", scratch / "init.sh"
+        init.write_text(build_uml_init(cmd, cwd=cwd, env=guest_env(env, where="uml"), rc_file=rc_file,
+                                       modules=tools.modules))
+        init.chmod(0o755)
+        uml_rc, up = _boot_guest(build_uml_argv(tools, init, scratch), cwd, timeout_s, dict(os.environ), "uml",
+                                 boot_timeout_s=UML_BOOT_TIMEOUT_S, hold_boot_output=True)
+        rc = _read_rc(rc_file)
+    if rc is None and not up:
+        raise GuestDidNotBoot(f"the uml guest did not boot (linux.uml exit code {uml_rc})")
+    if rc is None:
+        raise RunnerError(f"the uml guest ended before the command finished (linux.uml exit code {uml_rc})")
     return rc
 
 
@@ -550,23 +694,35 @@ def run_with_vcan(
     cwd: Path,
     timeout_s: float,
     force_vm: bool = False,
+    guest: str = "auto",
     env: Mapping[str, str] | None = None,
     rwdirs: Sequence[Path] = (),
 ) -> int:
     """Run ``cmd`` where a real vcan0 exists and return its exit code (125 = runner failure).
 
-    Natively if the running kernel has vcan (the link is created if needed), else inside ONE
-    virtme-ng VM boot (qemu TCG) with ``cwd``, /tmp and ``rwdirs`` writable.  ``cmd`` is an
-    argv list or a shell string.  ``timeout_s`` (seconds) covers the boot too.  The command
-    sees ``DUAV_VCAN_WHERE`` = "native" or "vm" (and ``DUAV_IN_VM=1`` in the VM).
+    Natively if the running kernel has vcan (the link is created if needed, unless ``force_vm`` or a ``guest``
+    is named), else inside ONE guest boot: User-mode Linux (``guest="uml"``; hostfs root, the whole host
+    filesystem writable), or where it does not boot virtme-ng under qemu TCG (``guest="qemu"``; ``cwd``, /tmp and
+    ``rwdirs`` writable).  ``cmd`` is an argv list or a shell string.  ``timeout_s`` (seconds) covers the boot
+    too.  The command sees ``DUAV_VCAN_WHERE`` = "native", "uml" or "qemu" (and ``DUAV_IN_VM=1`` in a guest).
     """
     cwd = Path(cwd).resolve()
+    if guest not in ("auto", *GUESTS):
+        _log(f"error: unknown guest {guest!r} (one of auto, {', '.join(GUESTS)})")
+        return RUNNER_FAILURE
     try:
-        if not force_vm and ensure_vcan_native():
+        if not force_vm and guest == "auto" and ensure_vcan_native():
             ensure_vcan_native(SECOND_CHANNEL)  # best effort: without it the tests run one pair at a time
             return _run_native(cmd, cwd, timeout_s, env or {})
-        if not force_vm:
-            _log(f"no native vcan0 ({probe_native_vcan().reason}); using a virtme-ng VM")
+        if guest == "auto" and not force_vm:
+            _log(f"no native vcan0 ({probe_native_vcan().reason}); using a guest kernel")
+        if guest in ("auto", "uml"):
+            try:
+                return _run_uml(cmd, cwd, timeout_s, env or {})
+            except RunnerError as exc:
+                if guest == "uml" or (not isinstance(exc, GuestDidNotBoot) and find_uml() is not None):
+                    raise
+                _log(f"User-mode Linux unavailable ({exc}); falling back to qemu (virtme-ng, TCG)")
         return _run_vm(cmd, cwd, timeout_s, env or {}, [Path(d) for d in rwdirs])
     except RunnerError as exc:
         _log(f"error: {exc}")
@@ -582,14 +738,18 @@ def check_report() -> tuple[bool, list[str]]:
     lines = [f"native vcan0: {probe.state} ({probe.reason})"]
     if probe.state in ("up", "creatable"):
         return True, [*lines, "vcan0 would come from: native"]
+    uml = find_uml()
+    lines.append(f"uml: {uml.kernel} with {uml.modules[0].parents[2]}" if uml is not None
+                 else "uml: MISSING (apt-get install user-mode-linux)")
     missing, vng, kernel = missing_apt_packages(), find_vng(), find_kernel()
     lines += [
-        "vcan0 would come from: vm (virtme-ng, qemu TCG)",
+        "vcan0 would come from: " + ("uml (User-mode Linux), qemu where it does not boot" if uml is not None
+                                     else "qemu (virtme-ng, TCG)"),
         f"vng: {vng or 'MISSING (pip install virtme-ng)'}",
         f"kernel: {kernel or 'MISSING (apt-get install linux-image-amd64)'}",
-        f"missing apt packages: {', '.join(missing) or 'none'}",
+        f"missing apt packages of the qemu fallback: {', '.join(missing) or 'none'}",
     ]
-    ready = not missing and vng is not None and kernel is not None
+    ready = uml is not None or (not missing and vng is not None and kernel is not None)
     lines.append("tooling: ready" if ready else "tooling: incomplete (a run installs it)")
     return ready, lines
 
@@ -599,21 +759,26 @@ how it works:
   If the running kernel has SocketCAN vcan (e.g. a developer laptop, as root), vcan0 is
   created (modprobe vcan; ip link add dev vcan0 type vcan; txqueuelen 1000) and CMD runs
   natively.  Otherwise (CI, containers: AF_CAN fails with errno 97) CMD runs inside ONE
-  virtme-ng boot of the Debian kernel in /boot under qemu without KVM (TCG): the guest sees
-  the host filesystem read-only over 9p, with the working directory and /tmp writable, sets
-  up vcan0 and runs CMD with the host's PATH/HOME/PYTHONPATH.  Booting takes about 20 s and
-  Python is ~20x slower in the guest, so wrap a whole test session, e.g.:
+  guest kernel boot, with vcan0 and vcan1 up and the host's PATH/HOME/PYTHONPATH:
+  - uml: User-mode Linux (linux.uml, Debian's user-mode-linux), the host's filesystem as
+    its root through hostfs (read-write), its own tmpfs on /tmp; boots in about 2 s and runs
+    Python at native speed;
+  - qemu: where UML does not boot, virtme-ng boots the Debian kernel in /boot under qemu
+    without KVM (TCG): the host filesystem read-only over 9p, the working directory and /tmp
+    writable; about 20 s of boot and Python ~20x slower.
+  Wrap a whole test session in one boot, e.g.:
 
       python -m testbed.vcan_runner -- python -m pytest -m vcan
 
-  Missing tooling is installed on first use: apt-get install qemu-system-x86
-  linux-image-amd64 busybox-static can-utils, and pip install virtme-ng.
-  CMD sees DUAV_VCAN_WHERE=native|vm (and DUAV_IN_VM=1 in the VM).  In the VM, /tmp is
-  the host's /tmp (shared) but TMPDIR points to a guest-local tmpfs, because 9p cannot
+  Missing tooling is installed on first use: apt-get install user-mode-linux busybox-static
+  can-utils (uml); qemu-system-x86 linux-image-amd64 busybox-static can-utils and
+  pip install virtme-ng (qemu, only when it is needed).
+  CMD sees DUAV_VCAN_WHERE=native|uml|qemu (and DUAV_IN_VM=1 in a guest).  Under qemu, /tmp
+  is the host's /tmp (shared) but TMPDIR points to a guest-local tmpfs, because 9p cannot
   handle unlinked open files (tempfile.TemporaryFile, pytest's output capture).
 
 exit status: CMD's own exit code; 125 if the runner failed (no kernel, apt/pip failed,
-VM timed out or died before CMD finished).
+the guest timed out or died before CMD finished).
 """
 
 
@@ -625,7 +790,9 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--force-vm", action="store_true", help="use the VM even if vcan is native")
+    parser.add_argument("--force-vm", action="store_true", help="use a guest even if vcan is native")
+    parser.add_argument("--guest", choices=("auto", *GUESTS), default="auto",
+                        help="where vcan0 comes from: auto (native, else uml, else qemu; default), or this guest")
     parser.add_argument("--timeout", type=float, default=1800.0, metavar="S",
                         help="overall timeout in seconds, boot included (default 1800)")
     parser.add_argument("--check", action="store_true",
@@ -659,7 +826,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"vng: {tools.vng}\nkernel: {tools.kernel}")
         return 0
     try:
-        return run_with_vcan(args.cmd, cwd=Path.cwd(), timeout_s=args.timeout, force_vm=args.force_vm)
+        return run_with_vcan(args.cmd, cwd=Path.cwd(), timeout_s=args.timeout, force_vm=args.force_vm,
+                             guest=args.guest)
     except KeyboardInterrupt:
         _log("interrupted (VM/command killed)")
         return 130

@@ -1,8 +1,9 @@
 """HIL on a real vcan0: controller and plant as separate OS processes, every frame on SocketCAN.
 
-Run through ``python -m testbed.vcan_runner -- python -m pytest -m vcan tests/test_hil_vcan.py`` (natively where
-the kernel has vcan, else inside one virtme-ng VM boot). Python in the VM is 17-27x slower than on the
-host, so real-time runs there use ``VM_RATE_HZ`` (measured: the guest sustains it) instead of 1 kHz.
+Run through ``python -m testbed.vcan_runner -- python -m pytest -m vcan tests/vcan/test_hil_vcan.py`` (natively
+where the kernel has vcan, else inside one guest kernel boot: User-mode Linux, or qemu TCG). A guest's system calls
+(UML) or all of its code (TCG) are slower than the host's, so real-time runs there use the rate that guest sustains
+cleanly (``REALTIME_RATE_HZ``, measured; docs/ci-guests.md) instead of 1 kHz.
 """
 
 from __future__ import annotations
@@ -34,12 +35,13 @@ from firmware_py.wire.messages import CtrlFault, CtrlState, CtrlStatus, RudderCm
 from hil.busmetrics import score_log
 from hil.orchestrate import realtime_feedback_timeout_ms
 from testbed import forkserver
+from testbed.vcan_runner import REALTIME_RATE_HZ
 
 pytestmark = pytest.mark.vcan
 ROOT = Path(__file__).resolve().parents[2]
-IN_VM = os.environ.get("DUAV_IN_VM") == "1"
-VM_RATE_HZ = 50.0  # real-time rate in the TCG guest: the highest it sustains (README: measured rates)
-RATE_HZ = VM_RATE_HZ if IN_VM else 1000.0
+WHERE = os.environ.get("DUAV_VCAN_WHERE", "native")  # native, uml or qemu: set by the vcan runner
+IN_VM = WHERE != "native"
+RATE_HZ = REALTIME_RATE_HZ[WHERE]
 LOCKSTEP_S = 1.0
 ARTIFACTS = ROOT / "out" / "vcan-tests"  # shared with the host (tmp_path lives in the guest's tmpfs)
 FEEDBACK_ID, STATUS_ID = dbc.frame_id("YAW_FEEDBACK"), dbc.frame_id("CTRL_STATUS")
@@ -236,7 +238,7 @@ def test_realtime_run_tracks_within_bound(vcan_channel: str) -> None:
     duration = 6.0
     got = hil_json("--law", "tde-ismc", "--reference", "c", "--rate-hz", str(RATE_HZ), "--duration", str(duration))
     bound = sim_metrics("c", "tde-ismc", duration, wire=True, dt_s=1 / RATE_HZ)
-    print(f"\nreal time at {RATE_HZ:g} Hz ({'VM' if IN_VM else 'native'}): RMSE {got['rmse']:.4f} deg "
+    print(f"\nreal time at {RATE_HZ:g} Hz ({WHERE}): RMSE {got['rmse']:.4f} deg "
           f"(lockstep sim at that rate {bound['rmse']:.4f}), controller overruns {got['controller_overruns']}, "
           f"latency {got['latency_us']}, rates {got['rates_hz']}")
     # documented bound (README): the exactness is lockstep's; real time must *track*, i.e. at most half the
