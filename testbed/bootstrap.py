@@ -6,8 +6,9 @@
 ``python3 -m testbed test``  installs the project with its test extras, runs every host test, then the
                                    systemd phase (``testbed.systemd_runner``: the deploy under this
                                    machine's systemd as PID 1 in a virtme-ng VM, one test per step), then
-                                   every ``vcan`` test on a real vcan0 (natively, or inside one virtme-ng
-                                   VM boot, installing qemu, a Debian kernel, can-utils and virtme-ng),
+                                   every ``vcan`` test on a real vcan0 (natively, or inside one guest
+                                   kernel boot: User-mode Linux, installing user-mode-linux and can-utils,
+                                   or where it does not boot a virtme-ng VM under qemu TCG),
                                    and ends with one line ``N passed, N failed, N skipped``.
 ``python3 -m testbed lock``  regenerates ``constraints.txt`` from the newest releases (see below).
 
@@ -94,11 +95,14 @@ def tally(line: str) -> dict[str, int] | None:
     return {k: int(n) for n, k in re.findall(r"(\d+) (passed|failed|errors?|skipped|xfailed|xpassed)", line)}
 
 
-VM_BOOTED = re.compile(r"\[vcan_runner\] VM booted in ([\d.]+) s")
+#: the vcan runner's line saying where vcan0 came from: a guest (its kind, boot time and real-time rate) or native
+GUEST_BOOTED = re.compile(r"\[vcan_runner\] (\w+) guest booted in ([\d.]+) s, real time at ([\d.]+) Hz")
+NATIVE_VCAN = re.compile(r"\[vcan_runner\] vcan0 is native, real time at ([\d.]+) Hz")
 
 
-def run_pytest(argv: list[str], seen: dict[str, float] | None = None) -> tuple[int, dict[str, int]]:
-    """Run a pytest command, stream its output, and count its closing line; ``seen`` gets the VM boot time."""
+def run_pytest(argv: list[str], seen: dict | None = None) -> tuple[int, dict[str, int]]:
+    """Run a pytest command, stream its output, and count its closing line; ``seen`` gets where vcan0 came from
+    (``guest``: native, uml or qemu), the guest's boot time (``vm_boot_s``) and the real-time rate (``realtime_hz``)."""
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     assert proc.stdout is not None
     counts: dict[str, int] = {}
@@ -107,8 +111,11 @@ def run_pytest(argv: list[str], seen: dict[str, float] | None = None) -> tuple[i
         sys.stdout.flush()
         if (found := tally(line)) is not None:
             counts = found
-        if seen is not None and (boot := VM_BOOTED.search(line)):
-            seen["vm_boot_s"] = float(boot.group(1))
+        if seen is not None and (boot := GUEST_BOOTED.search(line)):
+            seen["guest"], seen["vm_boot_s"], seen["realtime_hz"] = boot.group(1), float(boot.group(2)), float(
+                boot.group(3))
+        elif seen is not None and (native := NATIVE_VCAN.search(line)):
+            seen["guest"], seen["realtime_hz"] = "native", float(native.group(1))
     return proc.wait(), counts
 
 
@@ -206,18 +213,20 @@ def test(args: argparse.Namespace) -> int:
     return 0 if host_code == 0 and systemd_code == 0 and vcan_code == 0 and failed == 0 else 1
 
 
-def phase_line(phases: dict[str, float]) -> str:
-    """``phases: install 12 s, host tests 80 s, systemd 400 s, VM boot 20 s, vcan tests 230 s`` (systemd: the whole
-    systemd phase, its VM included; the VM boot is the vcan phase's, part of it when the VM runs it; natively
-    there is none)."""
+def phase_line(phases: dict) -> str:
+    """``phases: install 12 s, host tests 80 s, systemd 400 s, uml guest boot 2 s, vcan tests 150 s at 100 Hz real
+    time`` (systemd: the whole systemd phase, its VM included; the guest boot is the vcan phase's, part of it when a
+    guest runs it; natively there is none)."""
     boot = phases.get("vm_boot_s")
     vcan = phases.get("vcan_phase_s", 0.0) - (boot or 0.0)
     parts = [f"install {phases.get('install_s', 0):.0f} s", f"host tests {phases.get('host_tests_s', 0):.0f} s"]
     if "systemd_s" in phases:
         parts.append(f"systemd {phases['systemd_s']:.0f} s" + (" (beside the host tests)"
                                                                if phases.get("systemd_beside") else ""))
-    parts += [f"VM boot {boot:.0f} s"] if boot is not None else ["VM boot - (vcan0 native)"]
-    parts.append(f"vcan tests {vcan:.0f} s")
+    guest = phases.get("guest", "?")
+    parts += [f"{guest} guest boot {boot:.0f} s"] if boot is not None else [f"guest boot - (vcan0 {guest})"]
+    rate = phases.get("realtime_hz")
+    parts.append(f"vcan tests {vcan:.0f} s" + (f" at {rate:g} Hz real time" if rate is not None else ""))
     return "phases: " + ", ".join(parts)
 
 

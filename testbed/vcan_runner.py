@@ -58,6 +58,11 @@ UML_MODULES_ROOT = Path("/usr/lib/uml/modules")
 #: the CAN modules of the UML kernel, in load order (vcan needs can-dev's symbols), relative to ``<version>/kernel``
 UML_MODULES = ("net/can/can.ko", "net/can/can-raw.ko", "drivers/net/can/dev/can-dev.ko", "drivers/net/can/vcan.ko")
 UML_MEMORY = "3G"
+#: the links of the UML guest: vcan0 alone.  Its kernel has one CPU, so two lockstep pairs at once would only take
+#: turns on it (and, on a busy host, stall each other past the plant's answer timeout)
+UML_CHANNELS = (CHANNEL,)
+#: every socket's receive buffer in the UML guest [bytes] (net.core.rmem_default): about 20 000 CAN frames
+UML_RCVBUF_BYTES = 16 * 1024 * 1024
 #: seconds the UML guest may take to reach its init script before the runner falls back to qemu
 UML_BOOT_TIMEOUT_S = 120.0
 #: the guest kinds, best first, and the real-time rate [Hz] of a controller-plant pair each sustains cleanly
@@ -372,11 +377,11 @@ def _command_text(cmd: Sequence[str] | str) -> str:
     return shlex.join(cmd)
 
 
-def _vcan_links_setup() -> str:
-    """Shell text creating vcan0 and vcan1, up, with txqueuelen TXQUEUELEN (the driver is loaded already)."""
+def _vcan_links_setup(channels: Sequence[str] = (CHANNEL, SECOND_CHANNEL)) -> str:
+    """Shell text creating ``channels``, up, with txqueuelen TXQUEUELEN (the driver is loaded already)."""
     return " && ".join(
         f"ip link add dev {ch} type vcan && ip link set up {ch} && ip link set {ch} txqueuelen {TXQUEUELEN}"
-        for ch in (CHANNEL, SECOND_CHANNEL))
+        for ch in channels)
 
 
 def _script_body(cmd: Sequence[str] | str, *, cwd: Path, env: Mapping[str, str], rc_file: Path,
@@ -425,11 +430,13 @@ def build_uml_init(
 
     It mounts /proc, /sys, /dev (devtmpfs), /dev/shm and /tmp (tmpfs, the guest's own), sends stderr to the
     second console (the host's stderr), loads ``modules`` (the CAN modules, in order) and then does what the
-    qemu script does (``build_guest_script``).  It ends the guest with ``busybox poweroff -f``: PID 1 must never
-    exit.  The command's exit code reaches the host through ``rc_file``, a host file.
+    qemu script does (``build_guest_script``), with vcan0 alone (``UML_CHANNELS``).  It ends
+    the guest with ``busybox poweroff -f``: PID 1 must never exit.  The command's exit code reaches the host
+    through ``rc_file``, a host file.
     """
     insmod = " && ".join(f"insmod {shlex.quote(str(m))}" for m in modules)
-    body = _script_body(cmd, cwd=cwd, env=env, rc_file=rc_file, setup=f"{insmod} && {_vcan_links_setup()}")
+    body = _script_body(cmd, cwd=cwd, env=env, rc_file=rc_file,
+                        setup=f"{insmod} && {_vcan_links_setup(UML_CHANNELS)}")
     prologue = [
         "#!/bin/sh",
         "export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
@@ -438,6 +445,10 @@ def build_uml_init(
         "mount -t proc proc /proc; mount -t sysfs sysfs /sys",
         "mountpoint -q /dev || mount -t devtmpfs devtmpfs /dev",
         "mkdir -p /dev/shm && mount -t tmpfs tmpfs /dev/shm; mount -t tmpfs tmpfs /tmp",
+        # a recorder (duav hil's, candump) that the one guest CPU serves late must not drop frames: the default
+        # 208 KiB of receive buffer hold about 300 CAN frames, a lockstep pair sends that in a fraction of a second
+        f"echo {UML_RCVBUF_BYTES} > /proc/sys/net/core/rmem_default",
+        f"echo {UML_RCVBUF_BYTES} > /proc/sys/net/core/rmem_max",
     ]
     return "\n".join([*prologue, *body, "sync", "exec busybox poweroff -f"]) + "\n"
 

@@ -30,11 +30,12 @@ def test_tally_reads_the_closing_line_of_a_real_pytest_run(tmp_path: Path) -> No
 
 def test_run_pytest_streams_and_counts(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     (tmp_path / "test_one.py").write_text("def test_a(): pass\n")
-    seen: dict[str, float] = {}
-    code, counts = run_pytest([sys.executable, "-c", "print('[vcan_runner] VM booted in 14.5 s; running the command');"
+    seen: dict = {}
+    code, counts = run_pytest([sys.executable, "-c", "print('[vcan_runner] qemu guest booted in 14.5 s, real time at "
+                               "50 Hz; running the command in the guest');"
                                "import pytest, sys; sys.exit(pytest.main(['-q', '-p', 'no:cacheprovider', "
                                f"{str(tmp_path)!r}]))"], seen)
-    assert code == 0 and counts == {"passed": 1} and seen == {"vm_boot_s": 14.5}
+    assert code == 0 and counts == {"passed": 1} and seen == {"guest": "qemu", "vm_boot_s": 14.5, "realtime_hz": 50.0}
     assert "1 passed" in capsys.readouterr().out  # streamed through
 
 
@@ -44,13 +45,31 @@ def test_other_lines_are_not_counted(line: str) -> None:
 
 
 def test_phase_line() -> None:
-    assert phase_line({"install_s": 12.2, "host_tests_s": 80.4, "vm_boot_s": 20.0, "vcan_phase_s": 250.0}) == (
-        "phases: install 12 s, host tests 80 s, VM boot 20 s, vcan tests 230 s")
-    assert "VM boot - (vcan0 native)" in phase_line({"vcan_phase_s": 100.0})
-    with_systemd = {"install_s": 4, "host_tests_s": 123, "systemd_s": 401.4, "vm_boot_s": 16, "vcan_phase_s": 230}
+    uml = {"install_s": 12.2, "host_tests_s": 80.4, "guest": "uml", "vm_boot_s": 2.4, "realtime_hz": 100.0,
+           "vcan_phase_s": 150.0}
+    assert phase_line(uml) == (
+        "phases: install 12 s, host tests 80 s, uml guest boot 2 s, vcan tests 148 s at 100 Hz real time")
+    assert "guest boot - (vcan0 native), vcan tests 100 s at 1000 Hz" in phase_line(
+        {"vcan_phase_s": 100.0, "guest": "native", "realtime_hz": 1000.0})
+    with_systemd = {"install_s": 4, "host_tests_s": 123, "systemd_s": 401.4, "guest": "qemu", "vm_boot_s": 16,
+                    "realtime_hz": 50.0, "vcan_phase_s": 230}
     assert phase_line(with_systemd) == (
-        "phases: install 4 s, host tests 123 s, systemd 401 s, VM boot 16 s, vcan tests 214 s")
-    assert "systemd 401 s (beside the host tests), VM boot" in phase_line({**with_systemd, "systemd_beside": 1.0})
+        "phases: install 4 s, host tests 123 s, systemd 401 s, qemu guest boot 16 s, vcan tests 214 s at 50 Hz real "
+        "time")
+    assert "systemd 401 s (beside the host tests), qemu guest boot" in phase_line(
+        {**with_systemd, "systemd_beside": 1.0})
+
+
+@pytest.mark.parametrize(("line", "seen"), [
+    ("[vcan_runner] uml guest booted in 2.4 s, real time at 100 Hz; running the command in the guest",
+     {"guest": "uml", "vm_boot_s": 2.4, "realtime_hz": 100.0}),
+    ("[vcan_runner] vcan0 is native, real time at 1000 Hz; running in /w", {"guest": "native", "realtime_hz": 1000.0}),
+])
+def test_run_pytest_reads_where_vcan0_came_from(line: str, seen: dict, capsys: pytest.CaptureFixture[str]) -> None:
+    """The runner's own log line gives the phase line its guest, boot time and rate (one source: the runner)."""
+    got: dict = {}
+    code, _ = run_pytest([sys.executable, "-c", f"print({line!r})"], got)
+    assert code == 0 and got == seen
 
 
 def test_a_command_beside_the_host_tests_is_counted_and_timed(capsys: pytest.CaptureFixture[str]) -> None:

@@ -68,7 +68,7 @@ def test_guest_script_exports_env(tmp_path: Path) -> None:
     proc, _ = _run_script(tmp_path, [sys.executable, "-c", code], env)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout) == {
-        "WEIRD": "it's $x \"q\" `id`", "HOME": "/h o", "DUAV_VCAN_WHERE": "vm",
+        "WEIRD": "it's $x \"q\" `id`", "HOME": "/h o", "DUAV_VCAN_WHERE": "qemu",
         "DUAV_IN_VM": "1", "PYTHONUNBUFFERED": "1",
     }
     assert tmpdir.is_dir()
@@ -225,7 +225,91 @@ def test_runner_failure_is_125(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) 
         raise vr.RunnerError("no /boot/vmlinuz-* kernel found")
 
     monkeypatch.setattr(vr, "ensure_vm_tooling", fail)
-    assert vr.run_with_vcan(["true"], cwd=tmp_path, timeout_s=5, force_vm=True) == vr.RUNNER_FAILURE
+    assert vr.run_with_vcan(["true"], cwd=tmp_path, timeout_s=5, guest="qemu") == vr.RUNNER_FAILURE
+    assert vr.run_with_vcan(["true"], cwd=tmp_path, timeout_s=5, guest="no-such") == vr.RUNNER_FAILURE
+
+
+def _fake_uml_modules(root: Path, version: str, missing: str | None = None) -> Path:
+    for m in vr.UML_MODULES:
+        if m != missing:
+            (root / version / "kernel" / m).parent.mkdir(parents=True, exist_ok=True)
+            (root / version / "kernel" / m).write_bytes(b"")
+    return root
+
+
+def test_find_uml_takes_the_newest_complete_module_tree(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The newest tree holding all four CAN modules wins, in load order; an incomplete one does not count."""
+    monkeypatch.setattr(vr.shutil, "which", lambda name: "/usr/bin/linux.uml" if name == "linux.uml" else None)
+    root = _fake_uml_modules(tmp_path, "6.1.9")
+    _fake_uml_modules(root, "6.1.176")
+    _fake_uml_modules(root, "6.2.1", missing="drivers/net/can/vcan.ko")
+    tools = vr.find_uml(root)
+    assert tools is not None and tools.kernel == Path("/usr/bin/linux.uml")
+    assert [m.name for m in tools.modules] == ["can.ko", "can-raw.ko", "can-dev.ko", "vcan.ko"]
+    assert all(m.is_relative_to(root / "6.1.176") for m in tools.modules)
+    assert vr.find_uml(tmp_path / "none") is None
+
+
+def test_uml_init_loads_the_modules_in_order_then_runs_and_powers_off() -> None:
+    """PID 1 mounts what a process needs, loads can, can-raw, can-dev, vcan in that order, brings up vcan0 alone
+    with txqueuelen 1000 before the command, records its code in the host file and ends with poweroff -f."""
+    mods = [Path(f"/m/{n}.ko") for n in ("can", "can-raw", "can-dev", "vcan")]
+    text = vr.build_uml_init(["true"], cwd=Path("/w"), env={"A": "b"}, rc_file=Path("/var/tmp/x/rc"), modules=mods)
+    assert text.startswith("#!/bin/sh\n")
+    for mount in ("mount -t proc proc /proc", "mount -t sysfs sysfs /sys", "mount -t tmpfs tmpfs /tmp"):
+        assert mount in text
+    idx = [text.index(f"insmod {m}") for m in mods]
+    assert idx == sorted(idx)
+    assert "ip link add dev vcan0 type vcan" in text and "vcan1" not in text
+    assert idx[-1] < text.index("txqueuelen 1000") < text.index("cd /w") < text.index("export A=b")
+    assert 'echo "$rc" > /var/tmp/x/rc' in text
+    assert text.rstrip().endswith("exec busybox poweroff -f")
+
+
+def test_uml_argv_boots_the_host_root_through_hostfs(tmp_path: Path) -> None:
+    tools = vr.UmlTooling(Path("/usr/bin/linux.uml"), ())
+    argv = vr.build_uml_argv(tools, tmp_path / "init.sh", tmp_path)
+    assert argv[0] == "/usr/bin/linux.uml"
+    for arg in ("mem=3G", "rootfstype=hostfs", "rootflags=/", "rw", f"init={tmp_path / 'init.sh'}",
+                f"uml_dir={tmp_path}", "con0=null,fd:1", "con1=null,fd:2"):
+        assert arg in argv
+
+
+def _no_native(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    ran: list[str] = []
+    monkeypatch.setattr(vr, "ensure_vcan_native", lambda channel=vr.CHANNEL: False)
+    monkeypatch.setattr(vr, "_run_vm", lambda *a, **k: ran.append("qemu") or 5)
+    return ran
+
+
+def test_a_uml_guest_that_does_not_boot_falls_back_to_qemu(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    ran = _no_native(monkeypatch)
+
+    def no_boot(*_a: object) -> int:
+        ran.append("uml")
+        raise vr.GuestDidNotBoot("ptrace refused")
+
+    monkeypatch.setattr(vr, "_run_uml", no_boot)
+    assert vr.run_with_vcan(["true"], cwd=tmp_path, timeout_s=5) == 5
+    assert ran == ["uml", "qemu"]
+    ran.clear()
+    assert vr.run_with_vcan(["true"], cwd=tmp_path, timeout_s=5, guest="uml") == vr.RUNNER_FAILURE
+    assert ran == ["uml"], "a named guest has no fallback"
+
+
+def test_a_uml_guest_that_dies_under_the_command_is_not_run_again(monkeypatch: pytest.MonkeyPatch,
+                                                                   tmp_path: Path) -> None:
+    """Once the command started, its failure is the answer: running it a second time in qemu would hide it."""
+    ran = _no_native(monkeypatch)
+
+    def died(*_a: object) -> int:
+        ran.append("uml")
+        raise vr.RunnerError("the uml guest ended before the command finished")
+
+    monkeypatch.setattr(vr, "_run_uml", died)
+    monkeypatch.setattr(vr, "find_uml", lambda: vr.UmlTooling(Path("/usr/bin/linux.uml"), ()))
+    assert vr.run_with_vcan(["true"], cwd=tmp_path, timeout_s=5) == vr.RUNNER_FAILURE
+    assert ran == ["uml"]
 
 
 def test_native_path_exit_code_and_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
