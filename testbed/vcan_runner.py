@@ -76,10 +76,8 @@ TXQUEUELEN = 1000
 #: Line the guest script prints to stderr first; the runner swallows it and reports boot time.
 GUEST_UP_MARKER = "@@duav-vcan-runner: guest up@@"
 VM_SCRATCH_ROOT = Path("/tmp")
-#: where the UML guest's init script, rc file and control sockets live: the guest mounts its own tmpfs on /tmp
-UML_SCRATCH_ROOT = Path("/var/tmp")
-#: TMPDIR inside the guest: a guest-local tmpfs.  The shared /tmp is 9p, where operations on
-#: unlinked-but-open files fail with ENOENT (breaks tempfile.TemporaryFile, pytest capture).
+#: TMPDIR inside the guest: a guest-local tmpfs.  The shared /tmp is 9p (qemu) or hostfs (uml), where operations
+#: on unlinked-but-open files fail with ENOENT under 9p (breaks tempfile.TemporaryFile, pytest capture).
 GUEST_TMPDIR = "/run/duav-tmp"
 
 _IFF_UP = 0x1
@@ -353,7 +351,7 @@ def guest_env(env: Mapping[str, str] | None = None, host: Mapping[str, str] | No
 
     ``host`` defaults to ``os.environ``.  Also sets ``PYTHONUNBUFFERED=1`` (guest stdout is a
     virtio port or a console, so Python would otherwise block-buffer and the stream would not be
-    live), ``TMPDIR`` = GUEST_TMPDIR under qemu, /tmp (the guest's tmpfs) under uml (unless ``env`` overrides it),
+    live), ``TMPDIR`` = GUEST_TMPDIR (unless ``env`` overrides it),
     ``DUAV_VCAN_WHERE`` = ``where`` (the guest kind) and ``DUAV_IN_VM=1``.
     """
     host = os.environ if host is None else host
@@ -362,7 +360,7 @@ def guest_env(env: Mapping[str, str] | None = None, host: Mapping[str, str] | No
         if host.get(key):
             out[key] = host[key]
     out["PYTHONUNBUFFERED"] = "1"
-    out["TMPDIR"] = GUEST_TMPDIR if where == "qemu" else "/tmp"
+    out["TMPDIR"] = GUEST_TMPDIR
     out.update(env or {})
     out.update({"DUAV_VCAN_WHERE": where, "DUAV_IN_VM": "1"})
     return out
@@ -428,7 +426,8 @@ def build_uml_init(
 ) -> str:
     """Return the /bin/sh script that is PID 1 of the UML guest (root: the host's filesystem through hostfs).
 
-    It mounts /proc, /sys, /dev (devtmpfs), /dev/shm and /tmp (tmpfs, the guest's own), sends stderr to the
+    It mounts /proc, /sys, /dev (devtmpfs), /dev/shm and /run (tmpfs, the guest's own: TMPDIR is GUEST_TMPDIR in
+    it; /tmp stays the host's, where a checkout may live), sends stderr to the
     second console (the host's stderr), loads ``modules`` (the CAN modules, in order) and then does what the
     qemu script does (``build_guest_script``), with vcan0 alone (``UML_CHANNELS``).  It ends
     the guest with ``busybox poweroff -f``: PID 1 must never exit.  The command's exit code reaches the host
@@ -444,7 +443,7 @@ def build_uml_init(
         "stty -onlcr </dev/console 2>/dev/null; stty -onlcr </dev/tty1 2>/dev/null",  # no CR before each LF
         "mount -t proc proc /proc; mount -t sysfs sysfs /sys",
         "mountpoint -q /dev || mount -t devtmpfs devtmpfs /dev",
-        "mkdir -p /dev/shm && mount -t tmpfs tmpfs /dev/shm; mount -t tmpfs tmpfs /tmp",
+        "mkdir -p /dev/shm && mount -t tmpfs tmpfs /dev/shm; mount -t tmpfs tmpfs /run",
         # a recorder (duav hil's, candump) that the one guest CPU serves late must not drop frames: the default
         # 208 KiB of receive buffer hold about 300 CAN frames, a lockstep pair sends that in a fraction of a second
         f"echo {UML_RCVBUF_BYTES} > /proc/sys/net/core/rmem_default",
@@ -682,8 +681,7 @@ def _run_uml(cmd: Sequence[str] | str, cwd: Path, timeout_s: float, env: Mapping
     """
     tools = ensure_uml_tooling()
     _precompile(cwd)
-    # not under /tmp: the guest mounts its own tmpfs there
-    with tempfile.TemporaryDirectory(prefix="duav-uml-", dir=UML_SCRATCH_ROOT) as tmp:
+    with tempfile.TemporaryDirectory(prefix="duav-uml-", dir=VM_SCRATCH_ROOT) as tmp:
         scratch = Path(tmp)
         rc_file, init = scratch / "rc", scratch / "init.sh"
         init.write_text(build_uml_init(cmd, cwd=cwd, env=guest_env(env, where="uml"), rc_file=rc_file,

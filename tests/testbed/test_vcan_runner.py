@@ -256,8 +256,9 @@ def test_uml_init_loads_the_modules_in_order_then_runs_and_powers_off() -> None:
     mods = [Path(f"/m/{n}.ko") for n in ("can", "can-raw", "can-dev", "vcan")]
     text = vr.build_uml_init(["true"], cwd=Path("/w"), env={"A": "b"}, rc_file=Path("/var/tmp/x/rc"), modules=mods)
     assert text.startswith("#!/bin/sh\n")
-    for mount in ("mount -t proc proc /proc", "mount -t sysfs sysfs /sys", "mount -t tmpfs tmpfs /tmp"):
+    for mount in ("mount -t proc proc /proc", "mount -t sysfs sysfs /sys", "mount -t tmpfs tmpfs /run"):
         assert mount in text
+    assert "tmpfs /tmp" not in text, "a checkout under the host's /tmp must stay visible"
     idx = [text.index(f"insmod {m}") for m in mods]
     assert idx == sorted(idx)
     assert "ip link add dev vcan0 type vcan" in text and "vcan1" not in text
