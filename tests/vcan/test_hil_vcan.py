@@ -190,10 +190,10 @@ def test_lockstep_of_the_preview_law_on_streamed_setpoints_equals_sim(
     (d) from the angle, rate and acceleration on the wire) equals duav sim --wire, as the other laws do."""
     res = lockstep_runs[FLIGHT_RUN]
     got, want = res.got, res.want
-    print(f"\nflight d/tde-preview on {res.channel}: HIL rmse {got['rmse']:.9f} tv {got['control_tv']:.3f}; "
-          f"sim --wire rmse {want['rmse']:.9f} tv {want['control_tv']:.3f}")
+    print(f"\nflight d/tde-preview on {res.channel}: HIL rmse {got['rmse_measured']:.9f} tv {got['control_tv']:.3f}; "
+          f"sim --wire rmse {want['rmse_measured']:.9f} tv {want['control_tv']:.3f}")
     assert got["samples"] == want["samples"]
-    for key in ("rmse", "itae", "control_tv"):
+    for key in ("rmse_measured", "itae_measured", "control_tv"):
         assert got[key] == pytest.approx(want[key], rel=1e-6), key
     assert got["e2e_errors"] == {} and "TRACKING" in got["controller_states"]
 
@@ -256,8 +256,7 @@ def test_realtime_run_tracks_within_bound(vcan_channel: str) -> None:
     duration = 6.0
     got = hil_json("--law", "tde-ismc", "--reference", "c", "--rate-hz", str(RATE_HZ), "--duration", str(duration))
     bound = sim_metrics("c", "tde-ismc", duration, wire=True, dt_s=1 / RATE_HZ)
-    print(f"
-real time at {RATE_HZ:g} Hz ({WHERE}): RMSE {got['rmse_measured']:.4f} deg "
+    print(f"\nreal time at {RATE_HZ:g} Hz ({WHERE}): RMSE {got['rmse_measured']:.4f} deg "
           f"(lockstep sim at that rate {bound['rmse_measured']:.4f}), controller overruns {got['controller_overruns']}, "
           f"latency {got['latency_us']}, rates {got['rates_hz']}")
     # documented bound (README): the exactness is lockstep's; real time must *track*, i.e. at most half the
