@@ -257,7 +257,8 @@ def test_realtime_run_tracks_within_bound(vcan_channel: str) -> None:
     got = hil_json("--law", "tde-ismc", "--reference", "c", "--rate-hz", str(RATE_HZ), "--duration", str(duration))
     bound = sim_metrics("c", "tde-ismc", duration, wire=True, dt_s=1 / RATE_HZ)
     print(f"\nreal time at {RATE_HZ:g} Hz ({WHERE}): RMSE {got['rmse_measured']:.4f} deg "
-          f"(lockstep sim at that rate {bound['rmse_measured']:.4f}), controller overruns {got['controller_overruns']}, "
+          f"(lockstep sim at that rate {bound['rmse_measured']:.4f}), "
+          f"controller overruns {got['controller_overruns']}, "
           f"latency {got['latency_us']}, rates {got['rates_hz']}")
     # documented bound (README): the exactness is lockstep's; real time must *track*, i.e. at most half the
     # error of not moving at all (the reference's RMS over the run, 6.6 deg: bound 3.3 deg). Measured in the VM:
