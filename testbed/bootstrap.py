@@ -10,6 +10,8 @@
                                    VM boot, installing qemu, a Debian kernel, can-utils and virtme-ng),
                                    and ends with one line ``N passed, N failed, N skipped``.
 ``python3 -m testbed lock``  regenerates ``constraints.txt`` from the newest releases (see below).
+``python3 -m testbed wheelhouse --arch arm64|x86_64 DIR``  every wheel the controller needs for an offline board
+                                   without a compiler (``testbed.wheelhouse``; run it from the project's venv).
 
 Reproducible installs: both commands install the library versions the suite was last green with, pinned in
 ``constraints.txt`` (``pip install -c constraints.txt``); ``--latest`` installs the newest releases instead, so that
@@ -242,6 +244,34 @@ def demo(args: argparse.Namespace) -> int:
     return code
 
 
+def wheelhouse(args: argparse.Namespace) -> int:
+    from testbed.wheelhouse import wheelhouse as build  # needs `packaging`: imported only when asked for
+
+    return build(args)
+
+
+def add_wheelhouse_parser(sub: argparse._SubParsersAction) -> None:
+    w = sub.add_parser("wheelhouse", help="every wheel the controller needs, for an offline board without a compiler "
+                       "(arm64: what the registry lacks is built in an emulated Debian 12 root)",
+                       description="Every wheel the controller needs at run time, pinned by constraints.txt, for "
+                       "`pip install --no-index --find-links DIR duav` on a board with neither a compiler nor a "
+                       "network. Downloads what the registry has, builds what it lacks (arm64: inside an emulated "
+                       "Debian 12 arm64 root, debootstrap + qemu-user-static, kept in --cache), reuses what is "
+                       "in DIR. Run it as root from the project's venv. See docs/install-arm64.md.")
+    w.add_argument("--arch", required=True, choices=("arm64", "x86_64"), help="the board's architecture")
+    w.add_argument("dir", metavar="DIR", help="the wheelhouse directory (made if missing; wheels in it are reused)")
+    w.add_argument("--cache", default="~/.cache/duav",
+                   help="where the Debian roots are kept between runs (default: ~/.cache/duav)")
+    w.add_argument("--root", help="the arm64 build root (default: CACHE/arm64-build)")
+    w.add_argument("--verify", action="store_true", help="then install from DIR with --no-index on a fresh board "
+                   "(arm64: a fresh copy of a Debian 12 root without a compiler, under qemu-user; x86_64: a fresh "
+                   "venv from /usr/bin/python3) and run duav controller --check-install and a 2 s virtual-bus run")
+    w.add_argument("--keep-board", action="store_true", help="with --verify: keep the board's copy (under CACHE)")
+    w.add_argument("--write-table", action="store_true",
+                   help="rewrite testbed/arm64-wheels.txt with the run-time pins the registry has arm64 wheels of")
+    w.set_defaults(func=wheelhouse)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python3 -m testbed", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -260,6 +290,7 @@ def main(argv: list[str] | None = None) -> int:
                        f"pinned in {CONSTRAINTS.name} (to find an upstream break on purpose)")
     lk = sub.add_parser("lock", help=f"regenerate {CONSTRAINTS.name} from the newest releases (a fresh venv)")
     lk.set_defaults(func=lock)
+    add_wheelhouse_parser(sub)
     args = parser.parse_args(argv)
     return args.func(args)
 
