@@ -310,12 +310,13 @@ def build_in_root(root: Path, name: str, version: str, dest: Path) -> Path:
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
     script = ("test -x /opt/build/bin/pip || python3 -m venv /opt/build\n"
-              f"/opt/build/bin/pip wheel -q --disable-pip-version-check --no-deps --no-binary {name} "
+              f"/opt/build/bin/pip wheel --disable-pip-version-check --no-deps --no-binary {name} "
               f"-w /tmp/duav-wheels '{name}=={version}'")
+    say(f"building {name}=={version} from its sdist in {root} (emulated: minutes; pip's output follows)")
     with mounted(root):
-        result = chroot(root, script, capture_output=True, text=True)
+        result = chroot(root, script, stdout=sys.stderr)  # pip's progress is the run's progress
     if result.returncode != 0:
-        raise SystemExit(f"building {name}=={version} in {root} failed:\n{result.stdout}{result.stderr}")
+        raise SystemExit(f"building {name}=={version} in {root} failed (exit {result.returncode}, pip's output above)")
     built = sorted(out.glob("*.whl"))
     if len(built) != 1:
         raise SystemExit(f"building {name}=={version} gave {[p.name for p in built]}, not one wheel")
