@@ -290,9 +290,28 @@ def mounted(root: Path) -> Iterator[None]:
             subprocess.run(["umount", "-l", str(target)], check=False)
 
 
+#: the host's proxy settings, passed into a root's pip unchanged
+PASSED_ENV = ("HTTP_PROXY", "HTTPS_PROXY", "NO_PROXY", "http_proxy", "https_proxy", "no_proxy", "PIP_INDEX_URL",
+              "PIP_DEFAULT_TIMEOUT")
+ROOT_CA = "/etc/ssl/duav-host-ca.crt"
+
+
+def host_ca_bundle() -> Path | None:
+    """The CA bundle this machine's pip trusts where it is told one (``PIP_CERT``, ``REQUESTS_CA_BUNDLE``,
+    ``SSL_CERT_FILE``): behind a TLS-inspecting proxy a Debian root's own ca-certificates do not reach the registry."""
+    for var in ("PIP_CERT", "REQUESTS_CA_BUNDLE", "SSL_CERT_FILE"):
+        if (value := os.environ.get(var)) and Path(value).is_file():
+            return Path(value)
+    return None
+
+
 def chroot(root: Path, script: str, **kw) -> subprocess.CompletedProcess:
-    """``sh -ec script`` inside ``root``."""
-    env = {"PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin", "HOME": "/root", "LANG": "C.UTF-8"}
+    """``sh -ec script`` inside ``root``, with the host's proxy settings and CA bundle for pip."""
+    env = {"PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin", "HOME": "/root", "LANG": "C.UTF-8",
+           **{k: os.environ[k] for k in PASSED_ENV if k in os.environ}}
+    if (bundle := host_ca_bundle()) is not None:
+        shutil.copyfile(bundle, root / ROOT_CA.lstrip("/"))
+        env["PIP_CERT"] = ROOT_CA
     return subprocess.run(["chroot", str(root), "/bin/sh", "-ec", script], env=env, **kw)
 
 
@@ -310,7 +329,7 @@ def build_in_root(root: Path, name: str, version: str, dest: Path) -> Path:
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
     script = ("test -x /opt/build/bin/pip || python3 -m venv /opt/build\n"
-              f"/opt/build/bin/pip wheel --disable-pip-version-check --no-deps --no-binary {name} "
+              f"/opt/build/bin/pip wheel --disable-pip-version-check --no-cache-dir --no-deps --no-binary {name} "
               f"-w /tmp/duav-wheels '{name}=={version}'")
     say(f"building {name}=={version} from its sdist in {root} (emulated: minutes; pip's output follows)")
     with mounted(root):
