@@ -320,17 +320,19 @@ def pip_download(name: str, version: str, machine: str, dest: Path) -> bool:
     argv = [sys.executable, "-m", "pip", "download", "-q", "--disable-pip-version-check", "--no-deps",
             "--only-binary=:all:", "--python-version", PYTHON_VERSION, "--implementation", "cp",
             *[a for tag in platform_tags(machine) for a in ("--platform", tag)], "-d", str(dest), f"{name}=={version}"]
-    return subprocess.run(argv, capture_output=True, text=True).returncode == 0
+    return subprocess.run(argv, capture_output=True, text=True, env=pip_env()).returncode == 0
 
 
 def build_in_root(root: Path, name: str, version: str, dest: Path) -> Path:
-    """``pip wheel --no-deps name==version`` from the registry's sdist inside the emulated build root."""
+    """``pip wheel --no-deps name==version`` from the registry's sdist inside the emulated build root, always through
+    an isolated PEP 517 build (hdrhistogram's sdist has no pyproject.toml: the legacy ``setup.py bdist_wheel`` path
+    fails in a bare venv, ``invalid command 'bdist_wheel'``, measured)."""
     out = root / "tmp" / "duav-wheels"
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
     script = ("test -x /opt/build/bin/pip || python3 -m venv /opt/build\n"
-              f"/opt/build/bin/pip wheel --disable-pip-version-check --no-cache-dir --no-deps --no-binary {name} "
-              f"-w /tmp/duav-wheels '{name}=={version}'")
+              "/opt/build/bin/pip wheel --disable-pip-version-check --no-cache-dir --no-deps --use-pep517 "
+              f"--no-binary {name} -w /tmp/duav-wheels '{name}=={version}'")
     say(f"building {name}=={version} from its sdist in {root} (emulated: minutes; pip's output follows)")
     with mounted(root):
         result = chroot(root, script, stdout=sys.stderr)  # pip's progress is the run's progress
@@ -348,7 +350,7 @@ def build_on_host(name: str, version: str, dest: Path) -> Path:
     """``pip wheel`` here (x86_64: this machine is the architecture)."""
     with tempfile.TemporaryDirectory() as tmp:
         run([sys.executable, "-m", "pip", "wheel", "-q", "--disable-pip-version-check", "--no-deps", "--no-binary",
-             name, "-w", tmp, f"{name}=={version}"])
+             name, "-w", tmp, f"{name}=={version}"], env=pip_env())
         (built,) = Path(tmp).glob("*.whl")
         target = dest / built.name
         shutil.move(built, target)
@@ -361,7 +363,7 @@ def build_duav(dest: Path) -> Path:
         old.unlink()
     with tempfile.TemporaryDirectory() as tmp:
         run([sys.executable, "-m", "pip", "wheel", "-q", "--disable-pip-version-check", "--no-deps", "-w", tmp,
-             str(ROOT)])
+             str(ROOT)], env=pip_env())
         (built,) = Path(tmp).glob("duav-*.whl")
         target = dest / built.name
         shutil.move(built, target)
@@ -375,7 +377,7 @@ def check_complete(dest: Path, machine: str) -> None:
                 "--find-links", str(dest), "--only-binary=:all:", "--python-version", PYTHON_VERSION,
                 "--implementation", "cp", *[a for t in platform_tags(machine) for a in ("--platform", t)],
                 "-d", tmp, "duav"]
-        result = subprocess.run(argv, capture_output=True, text=True)
+        result = subprocess.run(argv, capture_output=True, text=True, env=pip_env())
     if result.returncode != 0:
         raise SystemExit(f"the wheelhouse does not resolve duav offline:\n{result.stdout}{result.stderr}")
     say(f"complete: pip resolves duav from {dest} alone (--no-index) for CPython {PYTHON_VERSION} on {machine}")
@@ -511,9 +513,18 @@ def verify(args: argparse.Namespace, dest: Path, cache: Path) -> int:
     return 0
 
 
+def pip_env() -> dict[str, str]:
+    """This environment for pip, without this machine's pip configuration (files and ``PIP_*`` but the CA bundle,
+    proxy and index): a local ``find-links`` or ``constraint`` must neither stand in for the registry nor slip
+    wheels into a ``--no-index`` install that should see the wheelhouse alone."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PIP_") or k in PASSED_ENV or k == "PIP_CERT"}
+    env["PIP_CONFIG_FILE"] = os.devnull
+    return env
+
+
 def _clean_env() -> dict[str, str]:
-    """This environment without the project's venv (the fresh venv must not see it)."""
-    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH", "PIP_CONSTRAINT")}
+    """``pip_env`` without the project's venv (the fresh venv must not see it)."""
+    env = {k: v for k, v in pip_env().items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
     venv_bin = str(Path(sys.executable).parent)
     env["PATH"] = os.pathsep.join(p for p in env.get("PATH", "").split(os.pathsep) if p != venv_bin)
     return env
