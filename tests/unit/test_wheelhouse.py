@@ -105,3 +105,14 @@ def test_the_platform_tags_stop_at_debian_12s_glibc():
     tags = wh.platform_tags("aarch64")
     assert "manylinux_2_36_aarch64" in tags and "manylinux_2_37_aarch64" not in tags
     assert "manylinux2014_aarch64" in tags and "linux_aarch64" in tags
+
+
+def test_pip_sees_neither_this_machines_pip_config_nor_its_find_links(monkeypatch):
+    """A local find-links or constraint must not stand in for the registry, nor slip into the --no-index install."""
+    monkeypatch.setenv("PIP_FIND_LINKS", "/opt/wheels")
+    monkeypatch.setenv("PIP_CONSTRAINT", "/etc/xdg/pip/constraints.txt")
+    monkeypatch.setenv("PIP_CERT", "/etc/ssl/certs/ca-certificates.crt")
+    env = wh.pip_env()
+    assert "PIP_FIND_LINKS" not in env and "PIP_CONSTRAINT" not in env
+    assert env["PIP_CERT"] == "/etc/ssl/certs/ca-certificates.crt"
+    assert env["PIP_CONFIG_FILE"] == wh.os.devnull
