@@ -34,8 +34,8 @@ def test_lockstep_on_dronecan_equals_sim_wire_on_dronecan(tmp_path: Path, refere
                    duration_s=0.5, wire=True)[0]
     m = rec.metrics("measured")
     assert report.samples == len(rec.t_s) == 500
-    assert report.rmse == pytest.approx(m.rmse, rel=1e-9)
-    assert report.itae == pytest.approx(m.itae, rel=1e-9)
+    assert report.rmse_measured == pytest.approx(m.rmse, rel=1e-9)
+    assert report.itae_measured == pytest.approx(m.itae, rel=1e-9)
     assert report.control_tv == pytest.approx(m.control_tv, rel=1e-9)
     assert report.e2e_errors == {} and "TRACKING" in report.controller_states
     # the rudders and the feedback crossed the bus as DroneCAN transfers, not as DBC frames
@@ -90,7 +90,7 @@ def test_the_metrics_of_a_dronecan_recording_are_read_from_its_29_bit_frames(tmp
     import json
 
     doc = json.loads(out.stdout)
-    assert doc["samples"] == 200 and doc["rmse"] is not None and math.isfinite(doc["rmse"])
+    assert doc["samples"] == 200 and doc["rmse_measured"] is not None and math.isfinite(doc["rmse_measured"])
 
 
 def _duav(*args: str) -> subprocess.CompletedProcess[str]:
