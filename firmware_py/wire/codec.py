@@ -118,11 +118,17 @@ DecodeResult = Accepted | Rejected
 # libraries' packing and E2E check plus a few comparisons.
 
 
+def _bit_field(sig: Signal) -> tuple[int, int]:
+    """The raw integers the signal's bits hold (two's complement where signed)."""
+    half = 1 << (sig.length - 1)
+    return (-half, half - 1) if sig.is_signed else (0, (half << 1) - 1)
+
+
 def _representable(sig: Signal) -> tuple[float, float]:
     """The physical range the signal's raw bits can carry (an IEEE float signal: everything, NaN included)."""
     if sig.is_float:
         return -math.inf, math.inf
-    lo, hi = (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed else (0, (1 << sig.length) - 1)
+    lo, hi = _bit_field(sig)
     a, b = lo * sig.scale + sig.offset, hi * sig.scale + sig.offset
     return min(a, b), max(a, b)
 
@@ -134,8 +140,9 @@ def _converter(annotation: object, sig: Signal) -> Callable[[float | int], objec
     if annotation is bool:
         return bool
     if isinstance(annotation, type) and issubclass(annotation, Enum):  # IntEnum, IntFlag: every valid raw value
-        table = {v: annotation(v) for v in range(int(sig.minimum), int(sig.maximum) + 1)  # type: ignore[arg-type]
-                 if issubclass(annotation, Flag) or v in sig.choices}
+        lo, hi = int(sig.minimum), int(sig.maximum)  # type: ignore[arg-type]
+        valid = range(lo, hi + 1) if issubclass(annotation, Flag) else [v for v in sig.choices if lo <= v <= hi]
+        table = {v: annotation(v) for v in valid}  # (an enumeration's table: its VAL_ entries, however wide its field)
         return table.__getitem__
     if annotation is int:
         return int
@@ -145,8 +152,7 @@ def _converter(annotation: object, sig: Signal) -> Callable[[float | int], objec
 def _raw_interval(sig: Signal, lo: float, hi: float) -> tuple[int, int]:
     """The raw values of ``sig`` whose physical value (cantools' arithmetic, ``raw * scale + offset``) lies in
     ``[lo, hi]``: an interval, the value being monotonic in the raw value (empty: low > high)."""
-    half = 1 << (sig.length - 1)
-    r_min, r_max = (-half, half - 1) if sig.is_signed else (0, (1 << sig.length) - 1)
+    r_min, r_max = _bit_field(sig)
 
     def inside(raw: int) -> bool:
         return lo <= raw * sig.scale + sig.offset <= hi
@@ -227,7 +233,8 @@ class MessageSpec:
     fields: tuple[tuple[str, tuple[str, ...]], ...]  # (field, its signals)
     converters: tuple[Callable[[float | int], object], ...]  # per field (single-signal fields)
     decode_checks: tuple[tuple[str, float, float, frozenset[int] | None], ...]  # signals a frame can get wrong
-    encode_checks: tuple[tuple[str, float, float, bool, frozenset[int] | None], ...]  # every application signal
+    # every application signal: (signal, low, high, integral, choices, raw low, raw high: what its bits hold)
+    encode_checks: tuple[tuple[str, float, float, bool, frozenset[int] | None, int | float, int | float], ...]
     crc: str = ""
     counter: str = ""
     # (signal, converter) per field when every field carries one signal, else None
@@ -274,13 +281,15 @@ class MessageSpec:
             else:
                 values.extend(value)
         x = 0
-        for v, (name, lo, hi, integral, choices), (shift, mask, scale, offset, to_raw) in zip(
+        for v, (name, lo, hi, integral, choices, raw_lo, raw_hi), (shift, mask, scale, offset, to_raw) in zip(
                 values, self.encode_checks, layout.pack, strict=True):  # type: ignore[union-attr]
             if type(v) is not float and (isinstance(v, bool) or not isinstance(v, (int, float))):
                 raise ValueError(f"{self.name}.{name} = {v!r} is not a number")
             if not lo <= v <= hi or (integral and v != int(v)) or (choices is not None and v not in choices):
                 raise ValueError(signal_problem(self.name, self.dbc_message.get_signal_by_name(name), v)[1])
             raw = round((v - offset) / scale) if to_raw is None else to_raw(v)
+            if not raw_lo <= raw <= raw_hi:  # a DBC range wider than the bit field: never wrap a value
+                raise ValueError(signal_problem(self.name, self.dbc_message.get_signal_by_name(name), v)[1])
             x |= (raw & mask) << shift
         if self.data_ids is not None:
             if not 0 <= counter < COUNTER_MODULO:
@@ -320,12 +329,14 @@ class MessageSpec:
     def encode_problem(self, values: SignalValues) -> tuple[RejectReason, str] | None:
         """``problem`` of values about to be sent: in range (NaN is not), integral where the scale is 1, a VAL_
         entry for an enumeration; the slow path only names what failed."""
-        for name, lo, hi, integral, choices in self.encode_checks:
+        for name, lo, hi, integral, choices, raw_lo, raw_hi in self.encode_checks:
             v = values[name]
             if type(v) is not float and (isinstance(v, bool) or not isinstance(v, (int, float))):
                 return RejectReason.MALFORMED, f"{self.name}.{name} = {v!r} is not a number"
-            if not lo <= v <= hi or (integral and v != int(v)) or (choices is not None and v not in choices):
-                return signal_problem(self.name, self.dbc_message.get_signal_by_name(name), v)
+            sig = self.dbc_message.get_signal_by_name(name)
+            if (not lo <= v <= hi or (integral and v != int(v)) or (choices is not None and v not in choices)
+                    or not raw_lo <= sig.conversion.numeric_scaled_to_raw(v) <= raw_hi):
+                return signal_problem(self.name, sig, v)
         return None
 
     def decoded_problem(self, values: SignalValues) -> tuple[RejectReason, str] | None:
@@ -349,14 +360,16 @@ def _spec(cls: type) -> MessageSpec:
     for _, names in fields_:
         for s in names:
             sig = message.get_signal_by_name(s)
-            lo, hi = float(sig.minimum), float(sig.maximum)  # type: ignore[arg-type]
+            lo, hi = dbc.signal_range(name, s)  # (a signal without [min|max] is refused here, by name)
             tol = abs(float(sig.scale)) * 1e-6  # the tolerance cantools' strict encode uses
             raw_lo, raw_hi = _representable(sig)
             choices = frozenset(sig.choices) if sig.choices else None
-            gaps = choices is not None and len(choices) < int(hi) - int(lo) + 1
+            inside = range(math.ceil(lo - tol), math.floor(hi + tol) + 1)  # the integers of the range
+            gaps = choices is not None and sum(v in inside for v in choices) < len(inside)  # one without VAL_
             if lo - tol > raw_lo or hi + tol < raw_hi or gaps or sig.is_float:
                 checks.append((s, lo - tol, hi + tol, choices if gaps else None))
-            encode_checks.append((s, lo - tol, hi + tol, sig.scale == 1 and sig.offset == 0, choices))
+            bits = (-math.inf, math.inf) if sig.is_float else _bit_field(sig)
+            encode_checks.append((s, lo - tol, hi + tol, sig.scale == 1 and sig.offset == 0, choices, *bits))
     data_ids = dbc.e2e_data_ids(name)
     crc, counter = (dbc.crc_signal(name), dbc.counter_signal(name)) if data_ids is not None else ("", "")
     single = (tuple((names[0], c) for (_, names), c in zip(fields_, converters, strict=True))
@@ -411,6 +424,10 @@ def signal_problem(message_name: str, sig: Signal, value: float | int) -> tuple[
     if sig.choices and int(value) not in sig.choices:
         allowed = ", ".join(f"{k}={v}" for k, v in sig.choices.items())
         return RejectReason.OUT_OF_RANGE, f"{where} = {value!r} has no VAL_ entry ({allowed})"
+    if not sig.is_float:  # a DBC range wider than the bit field: what the bits cannot carry is not sent
+        raw, (raw_lo, raw_hi) = sig.conversion.numeric_scaled_to_raw(value), _bit_field(sig)
+        if not raw_lo <= raw <= raw_hi:
+            return RejectReason.OUT_OF_RANGE, f"{where} = {value!r} is raw {raw}, beyond its {sig.length}-bit field"
     return None
 
 
