@@ -175,7 +175,9 @@ class Contract:
 
 @contextlib.contextmanager
 def _contract_loaded(database: Database) -> Iterator[None]:
-    """``dbc.database`` answering ``database`` (the codec asks ``dbc`` for every fact of the contract)."""
+    """``dbc.database`` answering ``database`` (the codec asks ``dbc`` for every fact of the contract) while one spec
+    is made; the contract's own specs are made first, so that nothing cached is built from the drawn one."""
+    specs()
     saved = dbc.database
     dbc.database = lambda: database  # type: ignore[assignment]
     try:
@@ -314,18 +316,17 @@ def _check_decode(c: Contract, raws: list[int], noise: int) -> None:
     decoded = c.message.decode(payload, decode_choices=False, scaling=True)
     assert [decoded[f.signal.name] for f in c.fields] == physical  # the oracle's arithmetic is cantools'
     bad = next((f for f, v in zip(c.fields, physical, strict=True) if not _allowed(c, f.signal, v)), None)
-    with _contract_loaded(c.database):
-        for decoder in _decoders(c):
-            result = decoder.decode(FRAME_ID, payload)
-            if bad is None:
-                assert isinstance(result, Accepted), (result, raws, physical)
-                want = (c.cls(tuple(float(v) for v in physical)) if len(c.spec.fields) < len(c.fields)
-                        else c.cls(*(f.annotation(v) for f, v in zip(c.fields, physical, strict=True))))
-                assert result.message == want and _field_types_match(result.message, want)
-            else:
-                v = physical[c.fields.index(bad)]
-                assert result == Rejected(RejectReason.OUT_OF_RANGE, FRAME_ID,
-                                          codec.signal_problem(NAME, bad.signal, v)[1]), (result, raws)  # type: ignore[index]
+    for decoder in _decoders(c):
+        result = decoder.decode(FRAME_ID, payload)
+        if bad is None:
+            assert isinstance(result, Accepted), (result, raws, physical)
+            want = (c.cls(tuple(float(v) for v in physical)) if len(c.spec.fields) < len(c.fields)
+                    else c.cls(*(f.annotation(v) for f, v in zip(c.fields, physical, strict=True))))
+            assert result.message == want and _field_types_match(result.message, want)
+        else:
+            v = physical[c.fields.index(bad)]
+            assert result == Rejected(RejectReason.OUT_OF_RANGE, FRAME_ID,
+                                      codec.signal_problem(NAME, bad.signal, v)[1]), (result, raws)  # type: ignore[index]
 
 
 @PROPERTY
@@ -442,12 +443,11 @@ def test_a_value_is_sent_exactly_when_the_contract_admits_it_and_packed_as_canto
         counter = data.draw(st.integers(0, COUNTER_MODULO - 1))
         ok = all(_encodable(c, f.signal, v) for f, v in zip(c.fields, values, strict=True))
         for spec in (c.spec, dataclasses.replace(c.spec, layout=None)):
-            with _contract_loaded(c.database):
-                if ok:
-                    assert bytes(codec._frame_data(spec, msg, counter)) == _cantools_bytes(c, values, counter)
-                else:
-                    with pytest.raises(ValueError, match=f"{NAME}.S"):
-                        codec._frame_data(spec, msg, counter)
+            if ok:
+                assert bytes(codec._frame_data(spec, msg, counter)) == _cantools_bytes(c, values, counter)
+            else:
+                with pytest.raises(ValueError, match=f"{NAME}.S"):
+                    codec._frame_data(spec, msg, counter)
 
 
 # --------------------------------------------------------------------------- what the codec does not generate
@@ -462,12 +462,11 @@ def test_big_endian_signals_fall_back_to_cantools_with_the_same_contract(data: s
         _check_decode(c, data.draw(_raws(c)), 0)
         values = data.draw(_values(c))
         msg = c.cls(*values)
-        with _contract_loaded(c.database):
-            if _encodable(c, c.fields[0].signal, values[0]):
-                assert bytes(codec._frame_data(c.spec, msg, 3)) == _cantools_bytes(c, values, 3)
-            else:
-                with pytest.raises(ValueError, match=f"{NAME}.S0"):
-                    codec._frame_data(c.spec, msg, 3)
+        if _encodable(c, c.fields[0].signal, values[0]):
+            assert bytes(codec._frame_data(c.spec, msg, 3)) == _cantools_bytes(c, values, 3)
+        else:
+            with pytest.raises(ValueError, match=f"{NAME}.S0"):
+                codec._frame_data(c.spec, msg, 3)
 
 
 def test_a_signal_without_a_range_is_refused_at_start_up_by_name() -> None:
