@@ -395,7 +395,8 @@ def _values(draw: st.DrawFn, c: Contract) -> list[object]:
         v = _physical(sig, raw)
         r_min, r_max = _bit_field(sig.length, sig.is_signed)
         edges = [float(sig.minimum), float(sig.maximum), _physical(sig, r_min), _physical(sig, r_max)]  # type: ignore[arg-type]
-        step = _tol(sig.scale) * draw(st.sampled_from([0.0, 0.5, -0.5, 2.0, -2.0, 4e5, -4e5, 6e5, -6e5, 1e6, -1e6]))
+        step = _tol(sig.scale) * draw(st.sampled_from([0.0, 0.5, -0.5, 1.0, -1.0, 2.0, -2.0, 4e5, -4e5, 6e5, -6e5,
+                                                       1e6, -1e6]))  # in tolerances: at, beside, half a quantum
         how = draw(st.sampled_from(["decoded", "decoded", "edge", "any"]))
         if how == "edge":
             v = draw(st.sampled_from(edges)) + step
@@ -544,3 +545,18 @@ def test_the_encoder_writes_exactly_the_counters_0_to_15(cls: type, counter: int
         for s in (spec, dataclasses.replace(spec, layout=None)):
             with pytest.raises(ValueError, match=rf"E2E counter {counter} outside 0\.\.15"):
                 codec._frame_data(s, EXAMPLES[cls], counter)
+
+
+def test_the_default_encoder_and_decoder_pack_with_the_generated_codec() -> None:
+    """Both paths give the same bytes, so only the specs tell which one a default ``Encoder``/``Decoder`` uses."""
+    for by_key in (Encoder()._specs, Decoder()._specs):
+        assert all(s.layout is not None and s.layout is specs()[s.cls].layout for s in by_key.values())
+    assert all(s.layout is None for s in Encoder(generated=False)._specs.values())
+
+
+@PROPERTY
+@given(st.integers(0, 0x7FF), st.binary(min_size=0, max_size=8), st.floats(0, 1e6))
+def test_to_can_message_is_a_classical_11_bit_data_frame(frame_id: int, data: bytes, timestamp: float) -> None:
+    msg = codec.to_can_message(frame_id, data, timestamp)
+    assert (msg.arbitration_id, bytes(msg.data), msg.timestamp, msg.dlc) == (frame_id, data, timestamp, len(data))
+    assert not msg.is_extended_id and not msg.is_remote_frame and not msg.is_error_frame and not msg.is_fd
