@@ -200,15 +200,22 @@ def _database(signals: list[Signal], protected: bool) -> Database:
     return Database(messages=[message])
 
 
-def _class(fields_: tuple[Field, ...], grouped: bool) -> type:
-    """``PropMsg``: one field per signal, or (``grouped``, all floats) one tuple field of them all, as RUDDER_CMD."""
-    if grouped:
-        names = tuple(f.signal.name for f in fields_)
-        spec = [("values", tuple, dataclasses.field(metadata={"signals": names}))]
-    else:
-        spec = [(f"f{k}", f.annotation, dataclasses.field(metadata={"signals": (f.signal.name,)}))
-                for k, f in enumerate(fields_)]
+def _class(fields_: tuple[Field, ...], scalars: int | None = None) -> type:
+    """``PropMsg``: one field per signal, or the first ``scalars`` so and one tuple field of the rest (floats), as
+    RUDDER_CMD carries its four rudders."""
+    n = len(fields_) if scalars is None else scalars
+    spec = [(f"f{k}", f.annotation, dataclasses.field(metadata={"signals": (f.signal.name,)}))
+            for k, f in enumerate(fields_[:n])]
+    if n < len(fields_):
+        names = tuple(f.signal.name for f in fields_[n:])
+        spec.append(("values", tuple, dataclasses.field(metadata={"signals": names})))
     return dataclasses.make_dataclass("PropMsg", spec, frozen=True)
+
+
+def _message(c: Contract, values: list[object]) -> object:
+    """The message of ``c`` carrying one value per signal (the grouped ones as a tuple)."""
+    n = len(c.spec.fields) - 1 if len(c.spec.fields) < len(c.fields) else len(c.fields)
+    return c.cls(*values[:n], *([tuple(values[n:])] if n < len(c.fields) else []))
 
 
 @st.composite
@@ -232,9 +239,12 @@ def contracts(draw: st.DrawFn, big_endian: bool = False) -> Contract:
         if not fields_:
             length = draw(st.sampled_from([1, 64 - first, draw(st.integers(1, 64 - first))]))
             fields_.append(draw(_field("S0", first + draw(st.integers(0, 64 - first - length)), length)))
-    grouped = len(fields_) > 1 and all(f.annotation is float for f in fields_) and draw(st.booleans())
+    scalars = None
+    if len(fields_) > 1 and draw(st.booleans()):  # the float signals at the end grouped into one tuple field
+        scalars = next((k for k in range(len(fields_)) if all(f.annotation is float for f in fields_[k:])), None)
+        scalars = None if scalars is None or scalars > len(fields_) - 2 else scalars  # a tuple of two or more
     database = _database([f.signal for f in fields_], protected)
-    cls = _class(tuple(fields_), grouped)
+    cls = _class(tuple(fields_), scalars)
     with _contract_loaded(database):
         spec = codec._spec(cls)
     return Contract(database, tuple(fields_), protected, cls, spec)
@@ -320,8 +330,9 @@ def _check_decode(c: Contract, raws: list[int], noise: int) -> None:
         result = decoder.decode(FRAME_ID, payload)
         if bad is None:
             assert isinstance(result, Accepted), (result, raws, physical)
-            want = (c.cls(tuple(float(v) for v in physical)) if len(c.spec.fields) < len(c.fields)
-                    else c.cls(*(f.annotation(v) for f, v in zip(c.fields, physical, strict=True))))
+            n = len(c.spec.fields) - 1 if len(c.spec.fields) < len(c.fields) else len(c.fields)
+            want = _message(c, [f.annotation(v) if k < n else float(v)
+                                for k, (f, v) in enumerate(zip(c.fields, physical, strict=True))])
             assert result.message == want and _field_types_match(result.message, want)
         else:
             v = physical[c.fields.index(bad)]
@@ -375,7 +386,7 @@ def test_every_raw_value_of_narrow_fields_is_judged_as_cantools_would() -> None:
                     sig = Signal("S0", start=start, length=length, is_signed=signed,
                                  conversion=BaseConversion.factory(scale, offset), minimum=lo, maximum=hi)
                     database = _database([sig], protected=False)
-                    cls = _class((Field(sig, float if scale != 1 else int),), grouped=False)
+                    cls = _class((Field(sig, float if scale != 1 else int),))
                     with _contract_loaded(database):
                         c = Contract(database, (Field(sig, float if scale != 1 else int),), False, cls,
                                      codec._spec(cls))
@@ -440,7 +451,7 @@ def test_a_value_is_sent_exactly_when_the_contract_admits_it_and_packed_as_canto
     c = data.draw(contracts())
     for _ in range(6):
         values = data.draw(_values(c))
-        msg = c.cls(tuple(values)) if len(c.spec.fields) < len(c.fields) else c.cls(*values)
+        msg = _message(c, values)
         counter = data.draw(st.integers(0, COUNTER_MODULO - 1))
         ok = all(_encodable(c, f.signal, v) for f, v in zip(c.fields, values, strict=True))
         for spec in (c.spec, dataclasses.replace(c.spec, layout=None)):
@@ -473,7 +484,7 @@ def test_big_endian_signals_fall_back_to_cantools_with_the_same_contract(data: s
 def test_a_signal_without_a_range_is_refused_at_start_up_by_name() -> None:
     sig = Signal("S0", start=12, length=8, conversion=BaseConversion.factory(0.5, 0))
     database = _database([sig], protected=True)
-    cls = _class((Field(sig, float),), grouped=False)
+    cls = _class((Field(sig, float),))
     with _contract_loaded(database), pytest.raises(ValueError, match=rf"{NAME}\.S0 has no \[min\|max\]"):
         codec._spec(cls)
 
