@@ -19,10 +19,15 @@ patched for the duration of one example) and check, for every raw value drawn:
 
 Every example is bounded (``max_examples``, derandomised, no deadline): the module runs in a few seconds.
 
-Mutants of ``firmware_py/wire/codec.py`` these tests (and the rest of the suite) cannot kill, because the code they
-change behaves the same on every input (the full run's figures are in ``docs/mutation-testing.md``):
+Mutants of ``firmware_py/wire/codec.py`` left alive because the code they change behaves the same on every input
+(found among the first codec mutants judged; the runs and their figures are in ``docs/mutation-testing.md``):
 
-(filled in from the mutation run)
+* ``Decoder.decode_can``: ``getattr(frame, "arbitration_id", -1)`` with the default ``None``: ``_malformed`` turns
+  an id ``int()`` refuses into -1, the same frame id;
+* ``MessageSpec.encode_problem`` (and ``packed``): ``type(v) is not float`` as ``type(None) is not float``: the type
+  test only skips, for a float, the ``isinstance`` tests, which a float passes anyway;
+* ``MessageSpec.to_signals``: ``zip(names, value, strict=True)`` with ``strict`` False, None or left out: the line
+  before refuses a tuple of the wrong length, so the lengths are always equal.
 """
 
 from __future__ import annotations
@@ -571,3 +576,41 @@ def test_to_can_message_is_a_classical_11_bit_data_frame(frame_id: int, data: by
     msg = codec.to_can_message(frame_id, data, timestamp)
     assert (msg.arbitration_id, bytes(msg.data), msg.timestamp, msg.dlc) == (frame_id, data, timestamp, len(data))
     assert not msg.is_extended_id and not msg.is_remote_frame and not msg.is_error_frame and not msg.is_fd
+
+
+def _made(fields_: list[Field], scalars: int | None, protected: bool) -> Contract:
+    database = _database([f.signal for f in fields_], protected)
+    cls = _class(tuple(fields_), scalars)
+    with _contract_loaded(database):
+        return Contract(database, tuple(fields_), protected, cls, codec._spec(cls))
+
+
+def _linear(name: str, start: int, length: int, scale: float, offset: float, lo: float, hi: float) -> Signal:
+    return Signal(name, start=start, length=length, is_signed=True, conversion=BaseConversion.factory(scale, offset),
+                  minimum=lo, maximum=hi)
+
+
+def test_a_scalar_field_beside_a_tuple_field_decodes_alike_on_both_paths() -> None:
+    fields_ = [Field(Signal("S0", start=12, length=4, conversion=BaseConversion.factory(1, 0), minimum=0, maximum=9),
+                     int),
+               Field(_linear("S1", 16, 12, 0.01, 0, -20.0, 20.0), float),
+               Field(_linear("S2", 28, 12, 0.5, 1, -100.0, 100.0), float)]
+    c = _made(fields_, 1, protected=True)
+    assert [names for _, names in c.spec.fields] == [("S0",), ("S1", "S2")]
+    for raws in ([0, 0, 0], [9, -2000, 198], [3, 2000, -202], [10, 5, 5], [7, -2001, 0], [7, 0, 199]):
+        _check_decode(c, raws, noise=0)
+
+
+@pytest.mark.parametrize(("scale", "offset", "lo", "hi"), [(0.01, 0, -40.95, 40.95), (0.5, 3, 3, 10.5),
+                                                             (-0.25, 1, -2, 1), (2, 0, -100, 100)])
+def test_the_tolerance_edges_are_inclusive_on_both_paths(scale: float, offset: float, lo: float, hi: float) -> None:
+    c = _made([Field(_linear("S0", 12, 16, scale, offset, lo, hi), float)], None, protected=True)
+    tol = _tol(scale)
+    for v in (lo - tol, hi + tol, math.nextafter(lo - tol, -math.inf), math.nextafter(hi + tol, math.inf)):
+        ok = lo - tol <= v <= hi + tol
+        for spec in (c.spec, dataclasses.replace(c.spec, layout=None)):
+            if ok:
+                assert bytes(codec._frame_data(spec, c.cls(v), 9)) == _cantools_bytes(c, [v], 9)
+            else:
+                with pytest.raises(ValueError, match=rf"{NAME}\.S0 = .* outside"):
+                    codec._frame_data(spec, c.cls(v), 9)
