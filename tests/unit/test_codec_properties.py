@@ -575,7 +575,8 @@ def test_the_default_encoder_and_decoder_pack_with_the_generated_codec() -> None
 def test_to_can_message_is_a_classical_11_bit_data_frame(frame_id: int, data: bytes, timestamp: float) -> None:
     msg = codec.to_can_message(frame_id, data, timestamp)
     assert (msg.arbitration_id, bytes(msg.data), msg.timestamp, msg.dlc) == (frame_id, data, timestamp, len(data))
-    assert not msg.is_extended_id and not msg.is_remote_frame and not msg.is_error_frame and not msg.is_fd
+    assert msg.is_extended_id is False and not msg.is_remote_frame and not msg.is_error_frame and not msg.is_fd
+    assert codec.to_can_message(frame_id, data).timestamp == 0.0
 
 
 def _made(fields_: list[Field], scalars: int | None, protected: bool) -> Contract:
