@@ -615,3 +615,13 @@ def test_the_tolerance_edges_are_inclusive_on_both_paths(scale: float, offset: f
             else:
                 with pytest.raises(ValueError, match=rf"{NAME}\.S0 = .* outside"):
                     codec._frame_data(spec, c.cls(v), 9)
+
+
+def test_a_value_at_the_tolerance_edge_does_not_hide_the_next_signal_s_problem() -> None:
+    fields_ = [Field(_linear("S0", 12, 16, 0.01, 0, -40.95, 40.95), float),
+               Field(_linear("S1", 28, 16, 0.5, 3, 3, 10.5), float)]
+    c = _made(fields_, None, protected=True)
+    for v in (-40.95 - _tol(0.01), 40.95 + _tol(0.01)):
+        for spec in (c.spec, dataclasses.replace(c.spec, layout=None)):
+            with pytest.raises(ValueError, match=rf"{NAME}\.S1 = 11.0 outside"):
+                codec._frame_data(spec, c.cls(v, 11.0), 0)
