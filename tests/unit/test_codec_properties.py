@@ -27,7 +27,9 @@ Mutants of ``firmware_py/wire/codec.py`` left alive because the code they change
 * ``MessageSpec.encode_problem`` (and ``packed``): ``type(v) is not float`` as ``type(None) is not float``: the type
   test only skips, for a float, the ``isinstance`` tests, which a float passes anyway;
 * ``MessageSpec.to_signals``: ``zip(names, value, strict=True)`` with ``strict`` False, None or left out: the line
-  before refuses a tuple of the wrong length, so the lengths are always equal.
+  before refuses a tuple of the wrong length, so the lengths are always equal;
+* ``MessageSpec.from_signals``: ``zip(self.fields, self.converters, strict=True)`` with ``strict=None``: ``_spec``
+  makes one converter per field, so the two are always of one length.
 """
 
 from __future__ import annotations
