@@ -627,3 +627,18 @@ def test_a_value_at_the_tolerance_edge_does_not_hide_the_next_signal_s_problem()
         for spec in (c.spec, dataclasses.replace(c.spec, layout=None)):
             with pytest.raises(ValueError, match=rf"{NAME}\.S1 = 11.0 outside"):
                 codec._frame_data(spec, c.cls(v, 11.0), 0)
+
+
+def test_a_decoded_value_exactly_at_the_tolerance_edge_is_accepted_on_both_paths() -> None:
+    """A DBC edge one tolerance inside a quantum (``minimum = -10 + tol``): the raw value of -10 lies exactly on the
+    widened edge, ``minimum - tol``, and is accepted; the raw value below is refused."""
+    tol = _tol(0.5)
+    lo, hi = -10.0 + tol, 10.0 - tol
+    assert lo - tol == -10.0 and hi + tol == 10.0  # the edges are exact in floating point
+    c = _made([Field(_linear("S0", 12, 8, 0.5, 0, lo, hi), float)], None, protected=False)
+    for raw in (-21, -20, 20, 21):
+        _check_decode(c, [raw], noise=0)
+    generated, reference = _decoders(c)
+    for decoder in (generated, reference):
+        assert isinstance(decoder.decode(FRAME_ID, _payload(c, [-20], 0)), Accepted)
+        assert isinstance(decoder.decode(FRAME_ID, _payload(c, [20], 0)), Accepted)
