@@ -28,8 +28,8 @@ Mutants of ``firmware_py/wire/codec.py`` left alive because the code they change
   test only skips, for a float, the ``isinstance`` tests, which a float passes anyway;
 * ``MessageSpec.to_signals``: ``zip(names, value, strict=True)`` with ``strict`` False, None or left out: the line
   before refuses a tuple of the wrong length, so the lengths are always equal;
-* ``MessageSpec.from_signals``: ``zip(self.fields, self.converters, strict=True)`` with ``strict=None``: ``_spec``
-  makes one converter per field, so the two are always of one length.
+* ``MessageSpec.from_signals``: ``zip(self.fields, self.converters, strict=True)`` with ``strict`` None, False or left
+  out: ``_spec`` makes one converter per field, so the two are always of one length.
 """
 
 from __future__ import annotations
@@ -642,3 +642,9 @@ def test_a_decoded_value_exactly_at_the_tolerance_edge_is_accepted_on_both_paths
     for decoder in (generated, reference):
         assert isinstance(decoder.decode(FRAME_ID, _payload(c, [-20], 0)), Accepted)
         assert isinstance(decoder.decode(FRAME_ID, _payload(c, [20], 0)), Accepted)
+    # the value on the edge does not hide the next signal's problem
+    c = _made([Field(_linear("S0", 12, 8, 0.5, 0, lo, hi), float), Field(_linear("S1", 20, 8, 1.5, 0, -3, 3), float)],
+              None, protected=False)
+    for decoder in _decoders(c):
+        result = decoder.decode(FRAME_ID, _payload(c, [-20, 3], 0))
+        assert isinstance(result, Rejected) and result.detail.startswith(f"{NAME}.S1 = 4.5 outside"), result
