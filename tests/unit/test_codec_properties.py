@@ -26,6 +26,8 @@ Mutants of ``firmware_py/wire/codec.py`` left alive because the code they change
   an id ``int()`` refuses into -1, the same frame id;
 * ``MessageSpec.encode_problem`` (and ``packed``): ``type(v) is not float`` as ``type(None) is not float``: the type
   test only skips, for a float, the ``isinstance`` tests, which a float passes anyway;
+* ``MessageSpec.packed``: ``zip(values, self.encode_checks, layout.pack, strict=True)`` with ``strict`` None, False
+  or left out: ``values`` has one entry per signal (a tuple of the wrong length is refused before), as the other two;
 * ``MessageSpec.to_signals``: ``zip(names, value, strict=True)`` with ``strict`` False, None or left out: the line
   before refuses a tuple of the wrong length, so the lengths are always equal;
 * ``MessageSpec.from_signals``: ``zip(self.fields, self.converters, strict=True)`` with ``strict`` None, False or left
@@ -646,5 +648,6 @@ def test_a_decoded_value_exactly_at_the_tolerance_edge_is_accepted_on_both_paths
     c = _made([Field(_linear("S0", 12, 8, 0.5, 0, lo, hi), float), Field(_linear("S1", 20, 8, 1.5, 0, -3, 3), float)],
               None, protected=False)
     for decoder in _decoders(c):
-        result = decoder.decode(FRAME_ID, _payload(c, [-20, 3], 0))
-        assert isinstance(result, Rejected) and result.detail.startswith(f"{NAME}.S1 = 4.5 outside"), result
+        for edge in (-20, 20):
+            result = decoder.decode(FRAME_ID, _payload(c, [edge, 3], 0))
+            assert isinstance(result, Rejected) and result.detail.startswith(f"{NAME}.S1 = 4.5 outside"), result
