@@ -604,6 +604,10 @@ def test_a_scalar_field_beside_a_tuple_field_decodes_alike_on_both_paths() -> No
     assert [names for _, names in c.spec.fields] == [("S0",), ("S1", "S2")]
     for raws in ([0, 0, 0], [9, -2000, 198], [3, 2000, -202], [10, 5, 5], [7, -2001, 0], [7, 0, 199]):
         _check_decode(c, raws, noise=0)
+    c = _made([fields_[0], Field(_linear("S3", 40, 8, 2, 0, -250, 250), float), *fields_[1:]], 2, protected=True)
+    assert [names for _, names in c.spec.fields] == [("S0",), ("S3",), ("S1", "S2")]
+    for raws in ([1, 2, 3, 4], [9, -125, -2000, 198], [2, 125, 7, -5]):
+        _check_decode(c, raws, noise=0)
 
 
 @pytest.mark.parametrize(("scale", "offset", "lo", "hi"), [(0.01, 0, -40.95, 40.95), (0.5, 3, 3, 10.5),
