@@ -467,8 +467,9 @@ def test_a_value_is_sent_exactly_when_the_contract_admits_it_and_packed_as_canto
             if ok:
                 assert bytes(codec._frame_data(spec, msg, counter)) == _cantools_bytes(c, values, counter)
             else:
-                with pytest.raises(ValueError, match=f"{NAME}.S"):
+                with pytest.raises(ValueError, match=f"{NAME}.S") as refused:
                     codec._frame_data(spec, msg, counter)
+                assert "not a number" not in str(refused.value)  # the refusal names the value and the problem
 
 
 # --------------------------------------------------------------------------- what the codec does not generate
