@@ -209,18 +209,24 @@ def test(args: argparse.Namespace) -> int:
     pip_install("test,vm,docs", args.latest)
     phases["install_s"] = time.monotonic() - t0
     totals: dict[str, int] = {}
+    systemd_argv = [sys.executable, "-m", "testbed.systemd_runner", "--timeout", str(args.systemd_timeout)]
+    # the systemd phase's one-vCPU VM, the longest phase, runs beside the checks and the host tests (measured on 2
+    # cores: 260 s beside the host tests, which took 282 s, against 246 s alone), never beside the vcan tests,
+    # whose real-time runs need the guest's CPU
+    beside = None if args.systemd_serial else Beside(systemd_argv)
+    if beside is not None:
+        say("the systemd phase runs beside the checks and the host tests (its output follows them)")
+        phases["systemd_beside"] = 1.0
     t0 = time.monotonic()
-    check_codes = checks()
+    try:
+        check_codes = checks()
+    except KeyboardInterrupt:
+        if beside is not None:
+            beside.kill()
+        raise
     phases["checks_s"] = time.monotonic() - t0
     totals["passed"] = sum(code == 0 for code in check_codes.values())
     totals["failed"] = sum(code != 0 for code in check_codes.values())
-    systemd_argv = [sys.executable, "-m", "testbed.systemd_runner", "--timeout", str(args.systemd_timeout)]
-    # the systemd phase's one-vCPU VM runs beside the host tests (measured on 2 cores: 260 s beside them, which
-    # took 282 s, against 246 s alone), never beside the vcan tests, whose real-time runs need the guest's CPU
-    beside = None if args.systemd_serial else Beside(systemd_argv)
-    if beside is not None:
-        say("the systemd phase runs beside the host tests (its output follows them)")
-        phases["systemd_beside"] = 1.0
     t0 = time.monotonic()
     try:
         host_code, host = run_pytest([sys.executable, "-m", "pytest", "-m", "not vcan", "-q",
@@ -271,7 +277,7 @@ def phase_line(phases: dict) -> str:
         parts.append(f"ruff and docs {phases['checks_s']:.0f} s")
     parts.append(f"host tests {phases.get('host_tests_s', 0):.0f} s")
     if "systemd_s" in phases:
-        parts.append(f"systemd {phases['systemd_s']:.0f} s" + (" (beside the host tests)"
+        parts.append(f"systemd {phases['systemd_s']:.0f} s" + (" (beside the checks and the host tests)"
                                                                if phases.get("systemd_beside") else ""))
     guest = phases.get("guest", "?")
     parts += [f"{guest} guest boot {boot:.0f} s"] if boot is not None else [f"guest boot - (vcan0 {guest})"]

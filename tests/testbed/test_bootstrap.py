@@ -56,7 +56,7 @@ def test_phase_line() -> None:
     assert phase_line(with_systemd) == (
         "phases: install 4 s, host tests 123 s, systemd 401 s, qemu guest boot 16 s, vcan tests 214 s at 50 Hz real "
         "time")
-    assert "systemd 401 s (beside the host tests), qemu guest boot" in phase_line(
+    assert "systemd 401 s (beside the checks and the host tests), qemu guest boot" in phase_line(
         {**with_systemd, "systemd_beside": 1.0})
 
 
