@@ -78,8 +78,13 @@ from firmware_py.wire.messages import (
     YawSetpoint,
 )
 
-PROPERTY = settings(max_examples=60, deadline=None, derandomize=True, database=None,
-                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+PROPERTY = settings(
+    max_examples=60,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 NAME = "PROP_MSG"  # the DBC name of the class ``PropMsg``
 FRAME_ID = 0x123
 DATA_IDS = bytes((0x23 + 17 * k) % 256 for k in range(16))
@@ -109,20 +114,23 @@ class Field:
 def _scale_offset(draw: st.DrawFn, identity: bool) -> tuple[float, float]:
     if identity:
         return 1, 0
-    scale = draw(st.one_of(st.sampled_from([0.01, 0.001, 0.5, 2, 0.1, 1e-4, 3, 0.25, 1, 10]),
-                           st.floats(1e-4, 1e3, allow_nan=False)))
+    scale = draw(
+        st.one_of(
+            st.sampled_from([0.01, 0.001, 0.5, 2, 0.1, 1e-4, 3, 0.25, 1, 10]), st.floats(1e-4, 1e3, allow_nan=False)
+        )
+    )
     if draw(st.booleans()) and draw(st.booleans()):
         scale = -scale
-    offset = draw(st.one_of(st.sampled_from([0, 0, -100, 12.5, 1000, -0.3, 7]),
-                            st.floats(-1e4, 1e4, allow_nan=False)))
+    offset = draw(st.one_of(st.sampled_from([0, 0, -100, 12.5, 1000, -0.3, 7]), st.floats(-1e4, 1e4, allow_nan=False)))
     if scale == 1 and offset == 0:
         offset = 1  # a scaled signal: identity conversions are drawn on their own
     return scale, offset
 
 
 @st.composite
-def _range(draw: st.DrawFn, length: int, signed: bool, scale: float, offset: float,
-           integral: bool) -> tuple[float, float]:
+def _range(
+    draw: st.DrawFn, length: int, signed: bool, scale: float, offset: float, integral: bool
+) -> tuple[float, float]:
     """A DBC ``[min|max]`` inside, at or beyond what the bit field carries, on or beside a quantum."""
     r_min, r_max = _bit_field(length, signed)
     kind = draw(st.sampled_from(["inside", "at", "beyond", "inside", "beyond_far"]))
@@ -144,8 +152,13 @@ def _range(draw: st.DrawFn, length: int, signed: bool, scale: float, offset: flo
 @st.composite
 def _field(draw: st.DrawFn, name: str, start: int, length: int, byte_order: str = "little_endian") -> Field:
     signed = draw(st.booleans()) if length > 1 else False
-    kind = draw(st.sampled_from(["scaled", "scaled", "int", "enum", "bool"] if length == 1 and not signed
-                                else ["scaled", "scaled", "int", "enum", "float_identity"]))
+    kind = draw(
+        st.sampled_from(
+            ["scaled", "scaled", "int", "enum", "bool"]
+            if length == 1 and not signed
+            else ["scaled", "scaled", "int", "enum", "float_identity"]
+        )
+    )
     scale, offset = draw(_scale_offset(identity=kind != "scaled"))
     choices = None
     if kind == "bool":
@@ -162,8 +175,16 @@ def _field(draw: st.DrawFn, name: str, start: int, length: int, byte_order: str 
         annotation = enum.IntEnum("Choice", {label: v for v, label in choices.items()})  # type: ignore[assignment]
         if draw(st.booleans()):
             lo, hi = float(min(values)), float(max(values))
-    sig = Signal(name, start=start, length=length, byte_order=byte_order, is_signed=signed,  # type: ignore[arg-type]
-                 conversion=BaseConversion.factory(scale, offset, choices), minimum=lo, maximum=hi)
+    sig = Signal(
+        name,
+        start=start,
+        length=length,
+        byte_order=byte_order,
+        is_signed=signed,  # type: ignore[arg-type]
+        conversion=BaseConversion.factory(scale, offset, choices),
+        minimum=lo,
+        maximum=hi,
+    )
     return Field(sig, annotation)
 
 
@@ -200,12 +221,28 @@ def _database(signals: list[Signal], protected: bool) -> Database:
     if protected:
         definition = DbcAttributeDefinition(dbc.E2E_ATTRIBUTE, kind="BO_", type_name="STRING")
         attributes[dbc.E2E_ATTRIBUTE] = DbcAttribute(",".join(str(b) for b in DATA_IDS), definition)
-        signals = [Signal(dbc.crc_signal(NAME), start=0, length=8, conversion=BaseConversion.factory(1, 0),
-                          minimum=0, maximum=255),
-                   Signal(dbc.counter_signal(NAME), start=8, length=4, conversion=BaseConversion.factory(1, 0),
-                          minimum=0, maximum=15), *signals]
-    message = DbcMessage(frame_id=FRAME_ID, name=NAME, length=8, signals=signals, strict=True,
-                         dbc_specifics=DbcSpecifics(attributes=attributes))
+        signals = [
+            Signal(
+                dbc.crc_signal(NAME), start=0, length=8, conversion=BaseConversion.factory(1, 0), minimum=0, maximum=255
+            ),
+            Signal(
+                dbc.counter_signal(NAME),
+                start=8,
+                length=4,
+                conversion=BaseConversion.factory(1, 0),
+                minimum=0,
+                maximum=15,
+            ),
+            *signals,
+        ]
+    message = DbcMessage(
+        frame_id=FRAME_ID,
+        name=NAME,
+        length=8,
+        signals=signals,
+        strict=True,
+        dbc_specifics=DbcSpecifics(attributes=attributes),
+    )
     return Database(messages=[message])
 
 
@@ -213,8 +250,10 @@ def _class(fields_: tuple[Field, ...], scalars: int | None = None) -> type:
     """``PropMsg``: one field per signal, or the first ``scalars`` so and one tuple field of the rest (floats), as
     RUDDER_CMD carries its four rudders."""
     n = len(fields_) if scalars is None else scalars
-    spec = [(f"f{k}", f.annotation, dataclasses.field(metadata={"signals": (f.signal.name,)}))
-            for k, f in enumerate(fields_[:n])]
+    spec = [
+        (f"f{k}", f.annotation, dataclasses.field(metadata={"signals": (f.signal.name,)}))
+        for k, f in enumerate(fields_[:n])
+    ]
     if n < len(fields_):
         names = tuple(f.signal.name for f in fields_[n:])
         spec.append(("values", tuple, dataclasses.field(metadata={"signals": names})))
@@ -307,7 +346,7 @@ def _raws(draw: st.DrawFn, c: Contract) -> list[int]:
         near = []
         for edge in (float(sig.minimum), float(sig.maximum)):  # type: ignore[arg-type]
             guess = (edge - sig.offset) / sig.scale
-            if math.isfinite(guess) and abs(guess) < 2.0 ** 66:
+            if math.isfinite(guess) and abs(guess) < 2.0**66:
                 near += [round(guess) + d for d in range(-2, 3)]
         near += [r_min, r_max, r_min + 1, r_max - 1, 0, -1, 1, *(sig.choices or ())]
         near = [r for r in near if r_min <= r <= r_max]
@@ -340,13 +379,19 @@ def _check_decode(c: Contract, raws: list[int], noise: int) -> None:
         if bad is None:
             assert isinstance(result, Accepted), (result, raws, physical)
             n = len(c.spec.fields) - 1 if len(c.spec.fields) < len(c.fields) else len(c.fields)
-            want = _message(c, [f.annotation(v) if k < n else float(v)
-                                for k, (f, v) in enumerate(zip(c.fields, physical, strict=True))])
+            want = _message(
+                c,
+                [
+                    f.annotation(v) if k < n else float(v)
+                    for k, (f, v) in enumerate(zip(c.fields, physical, strict=True))
+                ],
+            )
             assert result.message == want and _field_types_match(result.message, want)
         else:
             v = physical[c.fields.index(bad)]
-            assert result == Rejected(RejectReason.OUT_OF_RANGE, FRAME_ID,
-                                      codec.signal_problem(NAME, bad.signal, v)[1]), (result, raws)  # type: ignore[index]
+            assert result == Rejected(
+                RejectReason.OUT_OF_RANGE, FRAME_ID, codec.signal_problem(NAME, bad.signal, v)[1]
+            ), (result, raws)  # type: ignore[index]
 
 
 @PROPERTY
@@ -366,8 +411,12 @@ def test_the_raw_interval_is_exactly_the_raw_values_inside(data: st.DataObject) 
     c = data.draw(contracts())
     sig = c.fields[0].signal
     r_min, r_max = _bit_field(sig.length, sig.is_signed)
-    lo, hi = sorted((_physical(sig, data.draw(st.integers(r_min - 4, r_max + 4))),
-                     _physical(sig, data.draw(st.integers(r_min - 4, r_max + 4)))))
+    lo, hi = sorted(
+        (
+            _physical(sig, data.draw(st.integers(r_min - 4, r_max + 4))),
+            _physical(sig, data.draw(st.integers(r_min - 4, r_max + 4))),
+        )
+    )
     lo += data.draw(st.sampled_from([0.0, 0.3, -0.3, -math.inf])) * abs(sig.scale)
     hi += data.draw(st.sampled_from([0.0, 0.3, -0.3, math.inf])) * abs(sig.scale)
     if data.draw(st.booleans()) and data.draw(st.booleans()):
@@ -388,17 +437,28 @@ def test_every_raw_value_of_narrow_fields_is_judged_as_cantools_would() -> None:
         for signed in (False, True) if length > 1 else (False,):
             r_min, r_max = _bit_field(length, signed)
             for start in (0, 64 - length):
-                for scale, offset, lo, hi in [(1, 0, r_min + 1, r_max - 1), (1, 0, r_min, r_max),
-                                              (0.5, -1, r_min * 0.5 - 1, r_max * 0.5 - 1.25),
-                                              (-0.25, 3, (r_max - 1) * -0.25 + 3, r_min * -0.25 + 3),
-                                              (2, 0, r_min * 2 - 9, r_max * 2 + 9)]:
-                    sig = Signal("S0", start=start, length=length, is_signed=signed,
-                                 conversion=BaseConversion.factory(scale, offset), minimum=lo, maximum=hi)
+                for scale, offset, lo, hi in [
+                    (1, 0, r_min + 1, r_max - 1),
+                    (1, 0, r_min, r_max),
+                    (0.5, -1, r_min * 0.5 - 1, r_max * 0.5 - 1.25),
+                    (-0.25, 3, (r_max - 1) * -0.25 + 3, r_min * -0.25 + 3),
+                    (2, 0, r_min * 2 - 9, r_max * 2 + 9),
+                ]:
+                    sig = Signal(
+                        "S0",
+                        start=start,
+                        length=length,
+                        is_signed=signed,
+                        conversion=BaseConversion.factory(scale, offset),
+                        minimum=lo,
+                        maximum=hi,
+                    )
                     database = _database([sig], protected=False)
                     cls = _class((Field(sig, float if scale != 1 else int),))
                     with _contract_loaded(database):
-                        c = Contract(database, (Field(sig, float if scale != 1 else int),), False, cls,
-                                     codec._spec(cls))
+                        c = Contract(
+                            database, (Field(sig, float if scale != 1 else int),), False, cls, codec._spec(cls)
+                        )
                     for raw in range(r_min, r_max + 1):
                         _check_decode(c, [raw], noise=0x5A5A_5A5A_5A5A_5A5A)
 
@@ -415,8 +475,9 @@ def _values(draw: st.DrawFn, c: Contract) -> list[object]:
         v = _physical(sig, raw)
         r_min, r_max = _bit_field(sig.length, sig.is_signed)
         edges = [float(sig.minimum), float(sig.maximum), _physical(sig, r_min), _physical(sig, r_max)]  # type: ignore[arg-type]
-        step = _tol(sig.scale) * draw(st.sampled_from([0.0, 0.5, -0.5, 1.0, -1.0, 2.0, -2.0, 4e5, -4e5, 6e5, -6e5,
-                                                       1e6, -1e6]))  # in tolerances: at, beside, half a quantum
+        step = _tol(sig.scale) * draw(
+            st.sampled_from([0.0, 0.5, -0.5, 1.0, -1.0, 2.0, -2.0, 4e5, -4e5, 6e5, -6e5, 1e6, -1e6])
+        )  # in tolerances: at, beside, half a quantum
         how = draw(st.sampled_from(["decoded", "decoded", "edge", "any"]))
         if how == "edge":
             v = draw(st.sampled_from(edges)) + step
@@ -456,7 +517,8 @@ def _cantools_bytes(c: Contract, values: list[object], counter: int) -> bytes:
 @PROPERTY
 @given(st.data())
 def test_a_value_is_sent_exactly_when_the_contract_admits_it_and_packed_as_cantools_packs_it(
-        data: st.DataObject) -> None:
+    data: st.DataObject,
+) -> None:
     c = data.draw(contracts())
     for _ in range(6):
         values = data.draw(_values(c))
@@ -503,9 +565,13 @@ def test_a_signal_without_a_range_is_refused_at_start_up_by_name() -> None:
 
 
 PROTECTED = [cls for cls, s in specs().items() if s.protected]
-_SENT = (CtrlCmd(ModeReq.TRACK, Law.TDE_ISMC, Reference(0)), SysidCmd(15, SysidSignal.PRBS, 10.23, 40.95, 0.0, 409.5),
-         YawFeedback(-838.8608, 838.8607, FeedbackStatus(3)), RudderCmd((-40.95, 40.95, 0.01, -0.01)),
-         YawSetpoint(-524.288, 327.67, -3276.8))
+_SENT = (
+    CtrlCmd(ModeReq.TRACK, Law.TDE_ISMC, Reference(0)),
+    SysidCmd(15, SysidSignal.PRBS, 10.23, 40.95, 0.0, 409.5),
+    YawFeedback(-838.8608, 838.8607, FeedbackStatus(3)),
+    RudderCmd((-40.95, 40.95, 0.01, -0.01)),
+    YawSetpoint(-524.288, 327.67, -3276.8),
+)
 EXAMPLES = {type(m): Decoder().decode(*Encoder().encode(m)).message for m in _SENT}  # type: ignore[union-attr]
 
 
@@ -534,8 +600,11 @@ def test_the_counter_step_decides_acceptance_at_every_edge(cls: type, last: int,
     elif delta <= max_delta:
         assert result == Accepted(msg, delta - 1, spec.frame_id) and decoder.lost_frames == delta - 1
     else:
-        assert result == Rejected(RejectReason.COUNTER_JUMP, spec.frame_id, f"{spec.name}: counter jumped by "
-                                  f"{delta} (max {max_delta}); resynchronised")
+        assert result == Rejected(
+            RejectReason.COUNTER_JUMP,
+            spec.frame_id,
+            f"{spec.name}: counter jumped by {delta} (max {max_delta}); resynchronised",
+        )
         assert decoder.lost_frames == 0
     # the reference moved to ``counter`` on an accepted frame and on a jump, stayed at ``last`` on a stale one
     step = (counter + 1) % COUNTER_MODULO
@@ -592,15 +661,23 @@ def _made(fields_: list[Field], scalars: int | None, protected: bool) -> Contrac
 
 
 def _linear(name: str, start: int, length: int, scale: float, offset: float, lo: float, hi: float) -> Signal:
-    return Signal(name, start=start, length=length, is_signed=True, conversion=BaseConversion.factory(scale, offset),
-                  minimum=lo, maximum=hi)
+    return Signal(
+        name,
+        start=start,
+        length=length,
+        is_signed=True,
+        conversion=BaseConversion.factory(scale, offset),
+        minimum=lo,
+        maximum=hi,
+    )
 
 
 def test_a_scalar_field_beside_a_tuple_field_decodes_alike_on_both_paths() -> None:
-    fields_ = [Field(Signal("S0", start=12, length=4, conversion=BaseConversion.factory(1, 0), minimum=0, maximum=9),
-                     int),
-               Field(_linear("S1", 16, 12, 0.01, 0, -20.0, 20.0), float),
-               Field(_linear("S2", 28, 12, 0.5, 1, -100.0, 100.0), float)]
+    fields_ = [
+        Field(Signal("S0", start=12, length=4, conversion=BaseConversion.factory(1, 0), minimum=0, maximum=9), int),
+        Field(_linear("S1", 16, 12, 0.01, 0, -20.0, 20.0), float),
+        Field(_linear("S2", 28, 12, 0.5, 1, -100.0, 100.0), float),
+    ]
     c = _made(fields_, 1, protected=True)
     assert [names for _, names in c.spec.fields] == [("S0",), ("S1", "S2")]
     for raws in ([0, 0, 0], [9, -2000, 198], [3, 2000, -202], [10, 5, 5], [7, -2001, 0], [7, 0, 199]):
@@ -611,8 +688,9 @@ def test_a_scalar_field_beside_a_tuple_field_decodes_alike_on_both_paths() -> No
         _check_decode(c, raws, noise=0)
 
 
-@pytest.mark.parametrize(("scale", "offset", "lo", "hi"), [(0.01, 0, -40.95, 40.95), (0.5, 3, 3, 10.5),
-                                                             (-0.25, 1, -2, 1), (2, 0, -100, 100)])
+@pytest.mark.parametrize(
+    ("scale", "offset", "lo", "hi"), [(0.01, 0, -40.95, 40.95), (0.5, 3, 3, 10.5), (-0.25, 1, -2, 1), (2, 0, -100, 100)]
+)
 def test_the_tolerance_edges_are_inclusive_on_both_paths(scale: float, offset: float, lo: float, hi: float) -> None:
     c = _made([Field(_linear("S0", 12, 16, scale, offset, lo, hi), float)], None, protected=True)
     tol = _tol(scale)
@@ -627,8 +705,10 @@ def test_the_tolerance_edges_are_inclusive_on_both_paths(scale: float, offset: f
 
 
 def test_a_value_at_the_tolerance_edge_does_not_hide_the_next_signal_s_problem() -> None:
-    fields_ = [Field(_linear("S0", 12, 16, 0.01, 0, -40.95, 40.95), float),
-               Field(_linear("S1", 28, 16, 0.5, 3, 3, 10.5), float)]
+    fields_ = [
+        Field(_linear("S0", 12, 16, 0.01, 0, -40.95, 40.95), float),
+        Field(_linear("S1", 28, 16, 0.5, 3, 3, 10.5), float),
+    ]
     c = _made(fields_, None, protected=True)
     for v in (-40.95 - _tol(0.01), 40.95 + _tol(0.01)):
         for spec in (c.spec, dataclasses.replace(c.spec, layout=None)):
@@ -650,8 +730,11 @@ def test_a_decoded_value_exactly_at_the_tolerance_edge_is_accepted_on_both_paths
         assert isinstance(decoder.decode(FRAME_ID, _payload(c, [-20], 0)), Accepted)
         assert isinstance(decoder.decode(FRAME_ID, _payload(c, [20], 0)), Accepted)
     # the value on the edge does not hide the next signal's problem
-    c = _made([Field(_linear("S0", 12, 8, 0.5, 0, lo, hi), float), Field(_linear("S1", 20, 8, 1.5, 0, -3, 3), float)],
-              None, protected=False)
+    c = _made(
+        [Field(_linear("S0", 12, 8, 0.5, 0, lo, hi), float), Field(_linear("S1", 20, 8, 1.5, 0, -3, 3), float)],
+        None,
+        protected=False,
+    )
     for decoder in _decoders(c):
         for edge in (-20, 20):
             result = decoder.decode(FRAME_ID, _payload(c, [edge, 3], 0))
