@@ -94,7 +94,9 @@ command (0x050) > feedback (0x100) > rudder command (0x101) > setpoint (0x110) >
   (distinct within a list; no two messages share a DataID for the same counter value).
 * **Counter policy (receiver, `firmware_py.wire.codec.Decoder`).** delta = (counter - last) mod 16:
   0 = repeated -> rejected `STALE_COUNTER`; 1 = ok; 2..{mdc} = ok, delta-1 frames counted as lost;
-  {mdc1}..15 = rejected `COUNTER_JUMP` and the frame's counter becomes the new reference (resync);
+  {mdc1}..15 = rejected `COUNTER_JUMP`, the reference kept: the next frame is accepted if it follows the
+  reference, else if it follows the jump by one (resync; a repeat of the jump is `STALE_COUNTER`), so a
+  replayed old frame never costs the genuine frame after it;
   the first frame after start or `resync()` is accepted as the reference.
 * **Residual risk of E2E Profile 2.** Profile 2 selects the DataID with the alive counter it protects, so
   an error that flips counter bits also changes the check: the receiver computes the CRC with

@@ -40,13 +40,18 @@ Decoding (``Decoder``) never raises; it returns ``Accepted`` or ``Rejected``.
       added to ``Decoder.lost_frames`` ("OKSOMELOST": a frame lost at 1 kHz is
       tolerable, the value is still fresh);
     * delta > MAX_DELTA_COUNTER: ``COUNTER_JUMP`` ("WRONGSEQUENCE"); the frame's
-      counter becomes the new reference, so the next consecutive frame is
-      accepted again (one-frame resynchronisation).  The number of lost frames
-      is unknown (mod 16) and not counted; the timeout monitor covers outages.
+      counter is remembered as the jump, and the reference is kept: the next
+      frame is accepted if it follows the reference (delta 1..MAX_DELTA_COUNTER,
+      as above) or, failing that, if it follows the jump by exactly one (one-frame
+      resynchronisation, ``lost_frames=0``: how many were lost in the jump is
+      unknown mod 16; the timeout monitor covers outages); a repeat of the jump
+      is ``STALE_COUNTER``.  Keeping the reference is what makes a replayed old
+      frame harmless: a replay does not move it, so the genuine frame after it is
+      still accepted (a replay that became the reference would make that genuine
+      frame a jump of its own, and lose it).
 
-    The reference moves only on accepted frames (and on ``COUNTER_JUMP``); a
-    frame failing CRC, counter or range checks does not move it, so the next
-    good frame reports it as lost.
+    The reference moves only on accepted frames; a frame failing CRC, counter or
+    range checks does not move it, so the next good frame reports it as lost.
 """
 
 from __future__ import annotations
@@ -516,7 +521,8 @@ class Decoder:
         self.max_delta_counter = max_delta_counter
         self.rejections: collections.Counter[RejectReason] = collections.Counter()
         self.lost_frames = 0
-        self._last: dict[str, int] = {}
+        self._last: dict[str, int] = {}  # the reference: the counter last accepted, per message
+        self._jump: dict[str, int] = {}  # the counter of the last COUNTER_JUMP since then, per message
         self._specs = _packing(specs_by_id(), generated)
 
     def reset_counters(self) -> None:
@@ -528,8 +534,11 @@ class Decoder:
         """Forget the counter reference of one message (or all): the next frame is the new reference."""
         if message is None:
             self._last.clear()
+            self._jump.clear()
         else:
-            self._last.pop(spec_of(message).name, None)
+            name = spec_of(message).name
+            self._last.pop(name, None)
+            self._jump.pop(name, None)
 
     def decode_can(self, frame: can.Message) -> DecodeResult:
         """``decode`` of a python-can message."""
@@ -599,9 +608,16 @@ class Decoder:
             if delta == 0:
                 return Rejected(RejectReason.STALE_COUNTER, frame_id, f"{spec.name}: counter {counter} repeated")
             if delta is not None and delta > self.max_delta_counter:
-                self._last[spec.name] = counter  # resync on the jump; next consecutive frame is accepted
-                return Rejected(RejectReason.COUNTER_JUMP, frame_id, f"{spec.name}: counter jumped by {delta} "
-                                f"(max {self.max_delta_counter}); resynchronised")
+                jump = self._jump.get(spec.name)
+                step = None if jump is None else (counter - jump) % COUNTER_MODULO
+                if step == 0:
+                    return Rejected(RejectReason.STALE_COUNTER, frame_id,
+                                    f"{spec.name}: counter {counter} repeated (the last jump)")
+                if step != 1:  # the reference stays: a replayed old frame must not cost the genuine one after it
+                    self._jump[spec.name] = counter
+                    return Rejected(RejectReason.COUNTER_JUMP, frame_id, f"{spec.name}: counter jumped by {delta} "
+                                    f"(max {self.max_delta_counter}); the next frame after it resynchronises")
+                delta = 1  # the frame after the jump: resynchronised (frames lost in the jump unknown mod 16)
         if spec.layout is not None:  # the generated codec: checks on the raw integers
             message = spec.unpacked(payload)
             if type(message) is tuple:
@@ -614,6 +630,8 @@ class Decoder:
             message = spec.from_signals(values)  # type: ignore[arg-type]
         if spec.data_ids is not None:
             self._last[spec.name] = counter
+            if self._jump:
+                self._jump.pop(spec.name, None)
         return Accepted(message, 0 if delta is None else delta - 1, frame_id)
 
 

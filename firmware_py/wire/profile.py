@@ -104,18 +104,26 @@ class _Sequence:
     """The transfer id as an alive counter (the DBC receiver's semantics, modulo 32)."""
 
     def __init__(self) -> None:
-        self.last: int | None = None
+        self.last: int | None = None  # the reference: the transfer id last accepted
+        self.jump: int | None = None  # the transfer id of the last COUNTER_JUMP since then
 
     def check(self, tid: int) -> tuple[RejectReason | None, int]:
         if self.last is None:
             self.last = tid
             return None, 0
-        delta = (tid - self.last) % transfer.TRANSFER_ID_MODULO
+        modulo = transfer.TRANSFER_ID_MODULO
+        delta = (tid - self.last) % modulo
         if delta == 0:
             return RejectReason.STALE_COUNTER, 0
-        self.last = tid
         if delta > MAX_DELTA_COUNTER:
-            return RejectReason.COUNTER_JUMP, 0
+            step = None if self.jump is None else (tid - self.jump) % modulo
+            if step == 0:
+                return RejectReason.STALE_COUNTER, 0
+            if step != 1:  # the reference stays: a replayed old transfer must not cost the genuine one after it
+                self.jump = tid
+                return RejectReason.COUNTER_JUMP, 0
+            delta = 1  # the transfer after the jump: resynchronised
+        self.last, self.jump = tid, None
         return None, delta - 1
 
 

@@ -366,6 +366,48 @@ def test_counter_jumps_count_lost_frames_up_to_max_delta() -> None:
     assert isinstance(decoder.decode(*frames[18]), Accepted)  # sequence state survives reset_counters
 
 
+def test_a_replayed_old_frame_never_costs_the_genuine_frame_after_it() -> None:
+    """A replay of a frame 1..12 frames older than the newest (one that waited behind newer ones, as under load on
+    vcan) is a COUNTER_JUMP that keeps the reference: the genuine frame after it follows the reference and is
+    accepted with nothing lost. (A jump that became the reference made that genuine frame a jump too: one genuine
+    sample lost per replay, and in lockstep a controller waiting for a feedback that was on the bus.) A replay 13..15
+    frames old is delta 3..1 to a 4-bit counter: indistinguishable from fresh, the residual of Profile 2."""
+    for age in range(1, 13):
+        frames, decoder = _feedback_frames(40), Decoder()
+        for k in range(20):
+            assert isinstance(decoder.decode(*frames[k]), Accepted)
+        replay = decoder.decode(*frames[19 - age])
+        assert isinstance(replay, Rejected) and replay.reason is RejectReason.COUNTER_JUMP, age
+        for k in range(20, 25):
+            genuine = decoder.decode(*frames[k])
+            assert isinstance(genuine, Accepted) and genuine.lost_frames == 0, (age, k, genuine)
+            assert genuine.message.yaw_deg == float(k)
+        assert decoder.lost_frames == 0 and decoder.rejections == {RejectReason.COUNTER_JUMP: 1}
+
+
+def test_a_replay_after_the_next_genuine_frame_loses_nothing_and_a_repeated_jump_is_stale() -> None:
+    frames, decoder = _feedback_frames(8), Decoder()
+    for k in range(4):
+        decoder.decode(*frames[k])
+    late = decoder.decode(*frames[2])  # frame 2 replayed after frame 3: delta 15
+    assert isinstance(late, Rejected) and late.reason is RejectReason.COUNTER_JUMP
+    again = decoder.decode(*frames[2])
+    assert isinstance(again, Rejected) and again.reason is RejectReason.STALE_COUNTER
+    nxt = decoder.decode(*frames[4])
+    assert isinstance(nxt, Accepted) and nxt.lost_frames == 0 and decoder.lost_frames == 0
+
+
+def test_a_sender_that_really_jumped_is_resynchronised_by_its_second_frame() -> None:
+    frames, decoder = _feedback_frames(40), Decoder()
+    decoder.decode(*frames[0])
+    assert decoder.decode(*frames[8]).reason is RejectReason.COUNTER_JUMP  # type: ignore[union-attr]
+    assert decoder.decode(*frames[13]).reason is RejectReason.COUNTER_JUMP  # type: ignore[union-attr]
+    resumed = decoder.decode(*frames[14])  # follows the last jump by one: the new reference
+    assert isinstance(resumed, Accepted) and resumed.lost_frames == 0
+    assert isinstance(decoder.decode(*frames[15]), Accepted)
+    assert decoder.decode(*frames[8]).reason is RejectReason.COUNTER_JUMP  # type: ignore[union-attr]
+
+
 def test_max_delta_counter_configurable_and_resync() -> None:
     frames = _feedback_frames(20)
     decoder = Decoder(max_delta_counter=15)

@@ -406,12 +406,16 @@ def test_the_counter_window_to_the_frame(max_delta: int) -> None:
             assert isinstance(result, Accepted) and result.lost_frames == delta - 1 == dec.lost_frames
         else:
             assert result.reason is RejectReason.COUNTER_JUMP  # type: ignore[union-attr]
-            assert f"counter jumped by {delta} (max {max_delta}); resynchronised" in result.detail  # type: ignore
+            assert f"counter jumped by {delta} (max {max_delta}); the next frame after it resynchronises" in \
+                result.detail  # type: ignore[union-attr]
             assert result.frame_id == dbc.frame_id("YAW_SETPOINT")  # type: ignore[union-attr]
-            # resynchronised on the jumped frame's counter: the same frame again is stale, the next one is fresh
+            # the jump is remembered: the same frame again is stale, the next one resynchronises
             again = dec.decode(*raw_frame("YAW_SETPOINT", (5 + delta) % 16))
             assert again.reason is RejectReason.STALE_COUNTER  # type: ignore[union-attr]
             nxt = dec.decode(*raw_frame("YAW_SETPOINT", (6 + delta) % 16))
+            if delta == 15:  # the frame after the jump carries the reference's own counter: a repeat
+                assert nxt.reason is RejectReason.STALE_COUNTER  # type: ignore[union-attr]
+                nxt = dec.decode(*raw_frame("YAW_SETPOINT", 6))  # and the one after it follows the reference
             assert isinstance(nxt, Accepted) and nxt.lost_frames == 0
 
 

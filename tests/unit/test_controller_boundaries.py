@@ -17,7 +17,7 @@ from firmware_py.control.limits import limit_rudder
 from firmware_py.control.references import evaluate, get_reference
 from firmware_py.controller import BurstMonitor, ControllerCore
 from firmware_py.wire import dbc
-from firmware_py.wire.codec import Accepted, Rejected, RejectReason
+from firmware_py.wire.codec import Accepted, Decoder, Encoder, Rejected, RejectReason
 from firmware_py.wire.messages import (
     CtrlCmd,
     CtrlFault,
@@ -684,3 +684,46 @@ def test_id_conflicts_are_counted_and_judge_nothing() -> None:
     assert h.core.id_conflicts == 4 and not h.core.rejections and h.core.valid_streak == 1
     assert len(h.core.e2e._times) == 0
     assert h.step().state is CtrlState.TRACKING
+
+
+# --- replays on the feedback path (the lockstep partner steps once per genuine sample) --------------------------
+
+def _feedback_step_run(replays_after: dict[int, list[int]], n: int = 120) -> tuple[list[float], ControllerCore]:
+    """A lockstep run on the exact clock without a bus: genuine YAW_FEEDBACK frames 0..n-1 through the controller's
+    decoder, one step per valid feedback (as ``ControllerNode.run_feedback``); after genuine frame j the frames
+    ``replays_after[j]`` (indices of earlier genuine frames; negative: frame -i CRC-corrupted) come again, as the
+    vcan test's injector sends them. Returns the rudder commands and the core."""
+    h = Harness()
+    h.cmd(ModeReq.TRACK, Law.TDE_ISMC, Reference.C)
+    encoder, decoder = Encoder(), Decoder()
+    frames = [encoder.encode(YawFeedback(2.0 * math.sin(0.05 * j), 0.1 * math.cos(0.05 * j), VALID))
+              for j in range(n)]
+    commands: list[float] = []
+
+    def deliver(frame_id: int, data: bytes) -> None:
+        if h.core.on_frame(decoder.decode(frame_id, data), t(h.k + 1)) is not None:
+            commands.append(h.tick().rudder_deg)
+
+    for j, frame in enumerate(frames):
+        deliver(*frame)
+        for i in replays_after.get(j, []):
+            frame_id, data = frames[abs(i)]
+            deliver(frame_id, bytes([data[0] ^ 0x5A]) + data[1:] if i < 0 else data)
+    return commands, h.core
+
+
+def test_replayed_feedback_neither_steps_the_controller_nor_costs_a_genuine_sample() -> None:
+    """The vcan garbage test's race, to the frame: its injector replays a feedback frame it read a while ago, so
+    the replay can arrive after newer genuine frames (recorded under User-mode Linux: counter 10 again right after
+    counter 1). The replay is refused, and the genuine frame after it is still taken: the controller steps once per
+    genuine sample and commands exactly what it commands on a clean bus."""
+    clean, _ = _feedback_step_run({})
+    # nine refusals: one fewer than the default E2E burst (10 in the window), which is not the subject here
+    replays = {20: [13], 40: [39], 41: [41], 60: [52], 61: [60], 80: [-80], 90: [85], 100: [-100, 99]}
+    commands, core = _feedback_step_run(replays)
+    assert len(clean) == 120 and commands == clean
+    assert core.state is CtrlState.TRACKING and not core.faults
+    n_crc = sum(i < 0 for frames in replays.values() for i in frames)
+    assert core.rejections[RejectReason.CRC_MISMATCH] == n_crc
+    assert sum(core.rejections.values()) == sum(map(len, replays.values()))  # every replay refused, nothing else
+    assert core.lost_frames == 0

@@ -104,6 +104,19 @@ def test_the_yaw_is_unwrapped_across_the_half_turn() -> None:
     assert yaws == pytest.approx([170.0, 179.0, 181.0, 190.0, 260.0, 100.0], abs=0.1)
 
 
+def test_a_replayed_old_solution_never_costs_the_genuine_one_after_it() -> None:
+    """The transfer id as alive counter, as on the DBC path: an old transfer again is a jump that keeps the
+    reference, so the next genuine transfer is accepted with nothing lost."""
+    rx = profile.AttitudeReceiver(30)
+    for tid in range(10):
+        assert isinstance(_feed(rx, *profile.ahrs_solution(30, float(tid), 0.0, tid)), Accepted)
+    replay = _feed(rx, *profile.ahrs_solution(30, 2.0, 0.0, 2))
+    assert isinstance(replay, Rejected) and replay.reason is RejectReason.COUNTER_JUMP
+    genuine = _feed(rx, *profile.ahrs_solution(30, 10.0, 0.0, 10))
+    assert isinstance(genuine, Accepted) and genuine.lost_frames == 0
+    assert genuine.message.yaw_deg == pytest.approx(10.0, abs=0.1)
+
+
 def test_stale_jumping_corrupted_and_implausible_solutions_are_refused() -> None:
     rx = profile.AttitudeReceiver(30)
     assert isinstance(_feed(rx, *profile.ahrs_solution(30, 10.0, 1.0, 5)), Accepted)
