@@ -50,8 +50,12 @@ def build_parser(names: Sequence[str] = tuple(COMMANDS)) -> argparse.ArgumentPar
         description="Yaw controller of a single ducted-fan UAV (TDE-ISMC / SMC) as a CAN-bus actuator "
         "controller, with a hardware-in-the-loop plant node.",
     )
-    parser.add_argument("--version", action="version", version=f"duav {version()}",
-                        help="print the installed version (the package metadata) and exit")
+    parser.add_argument(
+        "--version",
+        action="version",
+        version=f"duav {version()}",
+        help="print the installed version (the package metadata) and exit",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in names:
         importlib.import_module(COMMANDS[name]).add_subparser(sub)
@@ -78,8 +82,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ModuleNotFoundError as exc:
         if exc.name not in HIL_EXTRA:
             raise
-        print(f"duav {args.command}: error: this command needs {exc.name}, part of the HIL extra: "
-              "pip install 'duav[hil]' (a controller-only install has what duav controller needs)", file=sys.stderr)
+        print(
+            f"duav {args.command}: error: this command needs {exc.name}, part of the HIL extra: "
+            "pip install 'duav[hil]' (a controller-only install has what duav controller needs)",
+            file=sys.stderr,
+        )
         return 1
 
 

@@ -10,12 +10,14 @@ import math
 from collections.abc import Callable, Sequence
 
 
-def number(low: float = -math.inf, high: float = math.inf, *, low_open: bool = False, unit: str = "",
-           integer: bool = False) -> Callable[[str], float]:
+def number(
+    low: float = -math.inf, high: float = math.inf, *, low_open: bool = False, unit: str = "", integer: bool = False
+) -> Callable[[str], float]:
     """A finite number in ``[low, high]`` (``(low, high]`` with ``low_open``), optionally a whole one."""
     bracket = "(" if low_open else "["
     allowed = f"{'a whole number' if integer else 'a finite number'} in {bracket}{low:g}, {high:g}]" + (
-        f" {unit}" if unit else "")
+        f" {unit}" if unit else ""
+    )
 
     def parse(text: str) -> float:
         try:
@@ -26,6 +28,7 @@ def number(low: float = -math.inf, high: float = math.inf, *, low_open: bool = F
         if not math.isfinite(value) or not above or value > high or (integer and not value.is_integer()):
             raise argparse.ArgumentTypeError(f"{text} is not allowed; expected {allowed}")
         return int(value) if integer else value
+
     return parse
 
 
@@ -38,11 +41,13 @@ def config_key(name: str) -> Callable[[str], object]:
             return config.check(name, text)
         except config.ConfigError as exc:
             raise argparse.ArgumentTypeError(str(exc)) from None
+
     return parse
 
 
 def choices_or_all(choices: Sequence[str]) -> Callable[[str], list[str]]:
     """A comma list of ``choices``, or ``all``."""
+
     def parse(text: str) -> list[str]:
         if text == "all":
             return list(choices)
@@ -51,4 +56,5 @@ def choices_or_all(choices: Sequence[str]) -> Callable[[str], list[str]]:
         if bad or not items:
             raise argparse.ArgumentTypeError(f"choose from {', '.join(choices)} or all (comma-separated), got {text!r}")
         return items
+
     return parse

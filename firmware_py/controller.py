@@ -85,8 +85,16 @@ FEEDBACK_VALID = FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID
 # fault and status bits as plain ints: IntFlag operations cost about 1 us each on the hot path
 _FEEDBACK_VALID = int(FEEDBACK_VALID)
 _FEEDBACK_TIMEOUT, _E2E_ERROR, _BUS_ERROR, _SATURATED, _OVERRUN, _ID_CONFLICT = (
-    int(f) for f in (CtrlFault.FEEDBACK_TIMEOUT, CtrlFault.E2E_ERROR, CtrlFault.BUS_ERROR, CtrlFault.SATURATED,
-                     CtrlFault.OVERRUN, CtrlFault.ID_CONFLICT))
+    int(f)
+    for f in (
+        CtrlFault.FEEDBACK_TIMEOUT,
+        CtrlFault.E2E_ERROR,
+        CtrlFault.BUS_ERROR,
+        CtrlFault.SATURATED,
+        CtrlFault.OVERRUN,
+        CtrlFault.ID_CONFLICT,
+    )
+)
 NODE = "CONTROLLER"  # this node's name in the DBC
 STATES_KEPT = 64  # the summary keeps the last this many states: memory stays flat however often the state changes
 _FAILSAFE_FAULTS = _FEEDBACK_TIMEOUT | _E2E_ERROR | _BUS_ERROR
@@ -160,8 +168,10 @@ class ControllerCore:
         self.yaw_error_deg = 0.0
         self.ticks = 0
         self._status_every = max(1, round(settings.status_period_ms / 1000 / self.dt_s))
-        self._status_ranges = {s: dbc.signal_range("CTRL_STATUS", s) for s in ("OVERRUNS", "MAX_LATENESS_US",
-                                                                                 "REJECTED_FRAMES", "YAW_ERROR")}
+        self._status_ranges = {
+            s: dbc.signal_range("CTRL_STATUS", s)
+            for s in ("OVERRUNS", "MAX_LATENESS_US", "REJECTED_FRAMES", "YAW_ERROR")
+        }
         self._setpoint_timeout_s = settings.setpoint_timeout_ms / 1000
         self.states_seen: collections.deque[CtrlState] = collections.deque([self.state], maxlen=STATES_KEPT)
         self.transitions: list[tuple[CtrlState, CtrlState]] = []  # since the node last took them (for its log)
@@ -362,8 +372,10 @@ class ControllerCore:
     # -- system identification -------------------------------------------------------------------------------
     def _sysid_begin(self, excitation: Excitation, now_s: float, why: str) -> None:
         self.sysid, self.sysid_start_s = excitation, now_s
-        self.sysid_events.append(f"sysid {excitation.signal} started ({why}): {excitation.amplitude_deg:g} deg, "
-                                 f"{excitation.f_start_hz:g}..{excitation.f_end_hz:g} Hz, {excitation.duration_s:g} s")
+        self.sysid_events.append(
+            f"sysid {excitation.signal} started ({why}): {excitation.amplitude_deg:g} deg, "
+            f"{excitation.f_start_hz:g}..{excitation.f_end_hz:g} Hz, {excitation.duration_s:g} s"
+        )
 
     def _sysid_end(self, why: str) -> None:
         if self.sysid is not None:
@@ -381,9 +393,13 @@ class ControllerCore:
         try:
             if req.f_end_hz > 0.5 / self.dt_s:
                 raise ValueError(f"f_end {req.f_end_hz:g} Hz above half the rate")
-            excitation = Excitation(req.signal.name.lower(), min(req.amplitude_deg,
-                                                                 self.settings.sysid_max_amplitude_deg),
-                                    req.f_start_hz, req.f_end_hz, req.duration_s)
+            excitation = Excitation(
+                req.signal.name.lower(),
+                min(req.amplitude_deg, self.settings.sysid_max_amplitude_deg),
+                req.f_start_hz,
+                req.f_end_hz,
+                req.duration_s,
+            )
         except ValueError as exc:
             self.sysid_refused += 1
             self.sysid_events.append(f"sysid request {req.request_id} refused: {exc}")
@@ -422,8 +438,16 @@ class ControllerCore:
             t_ref = None if self.reference is _SETPOINT else now_s - self.tracking_since_s
             if self.plan_wanted is not None:
                 self._take_plan(t_ref)  # type: ignore[arg-type]
-            raw = self.law.step(fb.yaw_deg, fb.yaw_rate_deg_s, yaw_ref, yaw_rate_ref, yaw_acc_ref, self.last_sent_deg,
-                                self.last_saturated, t_ref)
+            raw = self.law.step(
+                fb.yaw_deg,
+                fb.yaw_rate_deg_s,
+                yaw_ref,
+                yaw_rate_ref,
+                yaw_acc_ref,
+                self.last_sent_deg,
+                self.last_saturated,
+                t_ref,
+            )
             if self.sysid is not None:  # the excitation, before the limits: they hold as on every command
                 raw += self.sysid.value(now_s - self.sysid_start_s)
                 self._sysid_latched = True
@@ -444,9 +468,11 @@ class ControllerCore:
 
     def status(self) -> CtrlStatus:
         """``CTRL_STATUS`` now; its counters saturate at their DBC maximum (the sender's job)."""
+
         def saturate(signal: str, x: float) -> float:
             lo, hi = self._status_ranges[signal]
             return min(max(x, lo), hi)
+
         return CtrlStatus(
             state=self.state,
             faults=CtrlFault(self._latched | self.faults),

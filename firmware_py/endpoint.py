@@ -56,8 +56,13 @@ class Throttled:
 class BusEndpoint:
     """A python-can bus with the contract's encoder and decoder."""
 
-    def __init__(self, bus: can.BusABC, log: logging.Logger,
-                 on_receive_error: Callable[[], None] | None = None, link: DroneCanLink | None = None) -> None:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        log: logging.Logger,
+        on_receive_error: Callable[[], None] | None = None,
+        link: DroneCanLink | None = None,
+    ) -> None:
         self.bus = bus
         self.log = log
         self.encoder = Encoder()
@@ -83,8 +88,13 @@ class BusEndpoint:
     def decode(self, frame: can.Message) -> DecodeResult | None:
         """The message a received frame stands for (``Decoder.decode_can``; a 29-bit data frame: the DroneCAN
         link's, None while its transfer is under way or when the node does not consume it)."""
-        if (self.link is not None and frame.is_extended_id and not frame.is_error_frame
-                and not frame.is_remote_frame and not frame.is_fd):
+        if (
+            self.link is not None
+            and frame.is_extended_id
+            and not frame.is_error_frame
+            and not frame.is_remote_frame
+            and not frame.is_fd
+        ):
             return self.link.take(frame.arbitration_id, frame.data)
         return self.decoder.decode_can(frame)
 
@@ -105,12 +115,14 @@ class BusEndpoint:
                     self.bus.send(self.encoder.encode_can(msg), timeout=timeout_s)
                 else:
                     for can_id, data in frames:
-                        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=True),
-                                      timeout=timeout_s)
+                        self.bus.send(
+                            can.Message(arbitration_id=can_id, data=data, is_extended_id=True), timeout=timeout_s
+                        )
                 if link is not None and (extra := link.after(msg)):  # NodeStatus, service responses
                     for can_id, data in extra:
-                        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=True),
-                                      timeout=timeout_s)
+                        self.bus.send(
+                            can.Message(arbitration_id=can_id, data=data, is_extended_id=True), timeout=timeout_s
+                        )
             except (can.CanError, OSError) as exc:
                 failed = [*failed, msg]
                 self._send_warning.warning("send of %s failed: %s", type(msg).__name__, exc)
@@ -150,7 +162,9 @@ def dronecan_link(role: str, settings: ControllerSettings) -> DroneCanLink | Non
 
 def install_stop_handlers(stop: Callable[[signal.Signals], None]) -> None:
     """Call ``stop(signal)`` on SIGINT, SIGTERM and SIGHUP instead of dying (the node then stops cleanly)."""
+
     def handler(signum: int, _frame: object) -> None:
         stop(signal.Signals(signum))
+
     for sig in STOP_SIGNALS:
         signal.signal(sig, handler)

@@ -25,19 +25,25 @@ def _under_home(path: str) -> str | None:
 
 def problem(executable: str | None = None, prefix: str | None = None, base_prefix: str | None = None) -> str | None:
     """Why the unit could not run this interpreter (one line), or None. Defaults: this process's ``sys``."""
-    paths = {"the interpreter": executable if executable is not None else sys.executable,
-             "the venv (sys.prefix)": prefix if prefix is not None else sys.prefix,
-             "its base Python (sys.base_prefix)": base_prefix if base_prefix is not None else sys.base_prefix}
+    paths = {
+        "the interpreter": executable if executable is not None else sys.executable,
+        "the venv (sys.prefix)": prefix if prefix is not None else sys.prefix,
+        "its base Python (sys.base_prefix)": base_prefix if base_prefix is not None else sys.base_prefix,
+    }
     for what, path in paths.items():
         home = _under_home(path)
         if home is not None:
-            return (f"{what} {os.path.realpath(path)} lives under {home}, which the unit's ProtectHome=yes and "
-                    "DynamicUser=yes hide: every start would fail with status=203/EXEC; make the venv from the "
-                    "system Python: sudo /usr/bin/python3 -m venv /opt/duav")
+            return (
+                f"{what} {os.path.realpath(path)} lives under {home}, which the unit's ProtectHome=yes and "
+                "DynamicUser=yes hide: every start would fail with status=203/EXEC; make the venv from the "
+                "system Python: sudo /usr/bin/python3 -m venv /opt/duav"
+            )
     return None
 
 
 def summary() -> str:
     """The line ``--check-install`` prints when the install is fine."""
-    return (f"{sys.executable} -> {os.path.realpath(sys.executable)} (sys.prefix {sys.prefix}, sys.base_prefix "
-            f"{sys.base_prefix}): outside {', '.join(HOME_DIRECTORIES)}, so the unit can run it")
+    return (
+        f"{sys.executable} -> {os.path.realpath(sys.executable)} (sys.prefix {sys.prefix}, sys.base_prefix "
+        f"{sys.base_prefix}): outside {', '.join(HOME_DIRECTORIES)}, so the unit can run it"
+    )

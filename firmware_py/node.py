@@ -94,8 +94,11 @@ class Summary:
     def percentiles(h: HdrHistogram) -> dict[str, float]:
         if h.get_total_count() == 0:
             return {"p50": 0.0, "p99": 0.0, "max": 0.0}
-        return {"p50": float(h.get_value_at_percentile(50)), "p99": float(h.get_value_at_percentile(99)),
-                "max": float(h.get_max_value())}
+        return {
+            "p50": float(h.get_value_at_percentile(50)),
+            "p99": float(h.get_value_at_percentile(99)),
+            "max": float(h.get_max_value()),
+        }
 
     def text(self) -> str:
         lat, tick = self.percentiles(self.lateness_us), self.percentiles(self.tick_us)
@@ -103,11 +106,13 @@ class Summary:
         states = " -> ".join(self.states_seen)
         if self.transitions + 1 > len(self.states_seen):
             states = f"... -> {states} (the last {len(self.states_seen)} of {self.transitions + 1})"
-        return (f"ticks {self.ticks}, overruns {self.overruns}, lateness p50 {lat['p50']:.0f} us "
-                f"p99 {lat['p99']:.0f} us max {lat['max']:.0f} us, tick time p50 {tick['p50']:.0f} us "
-                f"p99 {tick['p99']:.0f} us, rejected frames: {rej}, lost frames {self.lost_frames}, "
-                f"bus errors {self.bus_errors}, id conflicts {self.id_conflicts}, "
-                f"{self.transitions} state transitions, states {states}")
+        return (
+            f"ticks {self.ticks}, overruns {self.overruns}, lateness p50 {lat['p50']:.0f} us "
+            f"p99 {lat['p99']:.0f} us max {lat['max']:.0f} us, tick time p50 {tick['p50']:.0f} us "
+            f"p99 {tick['p99']:.0f} us, rejected frames: {rej}, lost frames {self.lost_frames}, "
+            f"bus errors {self.bus_errors}, id conflicts {self.id_conflicts}, "
+            f"{self.transitions} state transitions, states {states}"
+        )
 
 
 class ControllerNode:
@@ -124,8 +129,12 @@ class ControllerNode:
         notifier: Notifier | None = None,
         planner: PlanService | None = None,
     ) -> None:
-        self.endpoint = BusEndpoint(bus, log, on_receive_error=lambda: self.core.on_bus_error(self.now_s),
-                                    link=dronecan_link("controller", settings))
+        self.endpoint = BusEndpoint(
+            bus,
+            log,
+            on_receive_error=lambda: self.core.on_bus_error(self.now_s),
+            link=dronecan_link("controller", settings),
+        )
         # systemd supervision (Type=notify, WatchdogSec=): a no-op outside systemd; on the wall clock
         self.notifier = notifier if notifier is not None else Notifier(None)
         self._ready = False
@@ -166,12 +175,18 @@ class ControllerNode:
             for request in core.plan_requests:
                 planner.submit(request)
             core.plan_requests.clear()
-        if self.settings.timing == "feedback" and (due := core.plan_due(now_s)) is not None and (
-                due not in self._plan_failed):
+        if (
+            self.settings.timing == "feedback"
+            and (due := core.plan_due(now_s)) is not None
+            and (due not in self._plan_failed)
+        ):
             t0 = time.perf_counter()
             planner.wait(due)
-            log.info("lockstep: waited %.3f s for the plan of reference %s at its due tick", time.perf_counter() - t0,
-                     due.spec.name)
+            log.info(
+                "lockstep: waited %.3f s for the plan of reference %s at its due tick",
+                time.perf_counter() - t0,
+                due.spec.name,
+            )
         if planner.in_flight:
             for request, plans in planner.poll():
                 if plans is None:
@@ -252,8 +267,9 @@ class ControllerNode:
 
     # -- the loops --------------------------------------------------------------------------------------------
     def run_timer(self, duration_s: float | None = None) -> None:
-        sched = DeadlineScheduler(self.settings.period_s, spin_s=self.settings.spin_us * 1e-6,
-                                  clock=self.clock, sleep=self.sleep)
+        sched = DeadlineScheduler(
+            self.settings.period_s, spin_s=self.settings.spin_us * 1e-6, clock=self.clock, sleep=self.sleep
+        )
         end = None if duration_s is None else sched.t0 + duration_s
         collect_every, last_collect = max(1, round(self.settings.rate_hz)), 0
         while not self.stopping and (end is None or sched.due(sched.index) < end):
@@ -296,8 +312,13 @@ class ControllerNode:
                 self.supervise(wall)  # waiting for the plant is healthy: the loop turns
 
     def run(self, timing: str, duration_s: float | None = None) -> Summary:
-        log.info("controller on %s: law %s, %.0f Hz, timing %s", self.bus.channel_info, self.settings.law,
-                 self.settings.rate_hz, timing)
+        log.info(
+            "controller on %s: law %s, %.0f Hz, timing %s",
+            self.bus.channel_info,
+            self.settings.law,
+            self.settings.rate_hz,
+            timing,
+        )
         try:
             with quiet_collector():
                 (self.run_feedback if timing == "feedback" else self.run_timer)(duration_s)
@@ -309,8 +330,10 @@ class ControllerNode:
         """STOPPING=1, then neutral rudders and a final status, then close the bus."""
         self.notifier.stopping("stopping: neutral rudders, final CTRL_STATUS")
         failed = self.endpoint.send([self.core.neutral(), self.core.status()])
-        log.info("final frames: neutral RUDDER_CMD and CTRL_STATUS %s", "sent" if not failed else
-                 f"NOT sent ({len(failed)} send(s) failed)")
+        log.info(
+            "final frames: neutral RUDDER_CMD and CTRL_STATUS %s",
+            "sent" if not failed else f"NOT sent ({len(failed)} send(s) failed)",
+        )
         s = self.summary
         self._lateness_us.fold()
         self._tick_us.fold()

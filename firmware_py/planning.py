@@ -58,16 +58,20 @@ def _worker_start() -> None:
 
 def worker_process() -> concurrent.futures.Executor:
     """One worker process (spawned, not forked: the task's process has threads and open buses), started niced."""
-    return concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                                  initializer=_worker_start)
+    return concurrent.futures.ProcessPoolExecutor(
+        max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start
+    )
 
 
 class PlanService:
     """Makes ``PlanRequest``s into plans with ``plan`` on ``executor()`` (default: a worker process), off the caller's
     thread. Thread-safe queues only: ``submit`` and ``poll`` never block."""
 
-    def __init__(self, plan: Callable[[PlanRequest], Plans] | None = None,
-                 executor: Callable[[], concurrent.futures.Executor] = worker_process) -> None:
+    def __init__(
+        self,
+        plan: Callable[[PlanRequest], Plans] | None = None,
+        executor: Callable[[], concurrent.futures.Executor] = worker_process,
+    ) -> None:
         if plan is None:
             from firmware_py.control.laws import make_plans as plan  # here: the worker imports this module bare
         self.plan, self._make_executor = plan, executor

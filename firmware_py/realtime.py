@@ -41,24 +41,30 @@ def apply(settings: ControllerSettings) -> list[str]:
         try:
             os.sched_setaffinity(0, settings.cpu_affinity)
         except OSError as exc:
-            raise RealtimeError(f"[realtime] cpu_affinity = {list(settings.cpu_affinity)}: refused ({exc.strerror}); "
-                                f"this machine has CPUs {sorted(os.sched_getaffinity(0))}") from None
+            raise RealtimeError(
+                f"[realtime] cpu_affinity = {list(settings.cpu_affinity)}: refused ({exc.strerror}); "
+                f"this machine has CPUs {sorted(os.sched_getaffinity(0))}"
+            ) from None
         done.append(f"CPU affinity {sorted(os.sched_getaffinity(0))}")
     if settings.sched_fifo_priority:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.sched_fifo_priority))
         except OSError as exc:
-            raise RealtimeError(f"[realtime] sched_fifo_priority = {settings.sched_fifo_priority}: SCHED_FIFO refused "
-                                f"({exc.strerror}); it needs root, CAP_SYS_NICE, or LimitRTPRIO= at least this high "
-                                "in the systemd unit") from None
+            raise RealtimeError(
+                f"[realtime] sched_fifo_priority = {settings.sched_fifo_priority}: SCHED_FIFO refused "
+                f"({exc.strerror}); it needs root, CAP_SYS_NICE, or LimitRTPRIO= at least this high "
+                "in the systemd unit"
+            ) from None
         done.append(f"SCHED_FIFO priority {settings.sched_fifo_priority}")
     if settings.mlockall:
         libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
         if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
             code = ctypes.get_errno()
-            raise RealtimeError(f"[realtime] mlockall = true: refused ({os.strerror(code)}); it needs root, "
-                                "CAP_IPC_LOCK, or LimitMEMLOCK=infinity in the systemd unit"
-                                + (" (or more RAM)" if code == errno.ENOMEM else "")) from None
+            raise RealtimeError(
+                f"[realtime] mlockall = true: refused ({os.strerror(code)}); it needs root, "
+                "CAP_IPC_LOCK, or LimitMEMLOCK=infinity in the systemd unit"
+                + (" (or more RAM)" if code == errno.ENOMEM else "")
+            ) from None
         done.append("memory locked (mlockall)")
     return done
 

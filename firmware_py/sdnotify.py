@@ -53,14 +53,16 @@ class Notifier:
     ``clock`` must be the clock whose readings the loop passes as ``now_s`` (the node's ``time.monotonic``).
     """
 
-    def __init__(self, address: str | None, watchdog_usec: int | None = None, *,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, address: str | None, watchdog_usec: int | None = None, *, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         self.address = address
         self.clock = clock
         self.watchdog_timeout_s: float | None = watchdog_usec / 1e6 if watchdog_usec and address else None
         #: ping period: half the timeout (sd_watchdog_enabled(3)); None when no watchdog is configured
         self.watchdog_interval_s: float | None = (
-            self.watchdog_timeout_s / 2 if self.watchdog_timeout_s is not None else None)
+            self.watchdog_timeout_s / 2 if self.watchdog_timeout_s is not None else None
+        )
         self._next_ping_s = -float("inf") if self.watchdog_interval_s is not None else float("inf")
         self._last_status: str | None = None
         self.sent = 0
@@ -76,8 +78,14 @@ class Notifier:
                 self._next_ping_s = float("inf")
 
     @classmethod
-    def from_environment(cls, environ: MutableMapping[str, str] | None = None, *, pid: int | None = None,
-                         unset_environment: bool = False, clock: Callable[[], float] = time.monotonic) -> Notifier:
+    def from_environment(
+        cls,
+        environ: MutableMapping[str, str] | None = None,
+        *,
+        pid: int | None = None,
+        unset_environment: bool = False,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> Notifier:
         """Read ``$NOTIFY_SOCKET``, ``$WATCHDOG_USEC`` and ``$WATCHDOG_PID`` (of ``os.environ`` by default).
 
         ``unset_environment`` removes them afterwards, as sd_notify(3)'s flag does, so that child processes
@@ -109,8 +117,9 @@ class Notifier:
         except OSError as exc:  # socket gone (ENOENT, ECONNREFUSED), queue full (EAGAIN), EPERM ...
             self.failures += 1
             if self.failures == 1:
-                log.warning("systemd notification %r not delivered: %s (further failures are only counted)",
-                            assignments[0], exc)
+                log.warning(
+                    "systemd notification %r not delivered: %s (further failures are only counted)", assignments[0], exc
+                )
             return False
         self.sent += 1
         return True

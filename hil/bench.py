@@ -50,8 +50,10 @@ from firmware_py.wire.messages import (
 )
 
 WARM_UP = 1000
-BASELINE = ("receive YAW_SETPOINT and YAW_FEEDBACK, cantools-decode both and check their P02 CRC with autosar-e2e; "
-            "cantools-encode, protect and send one RUDDER_CMD")
+BASELINE = (
+    "receive YAW_SETPOINT and YAW_FEEDBACK, cantools-decode both and check their P02 CRC with autosar-e2e; "
+    "cantools-encode, protect and send one RUDDER_CMD"
+)
 VALID = FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID
 
 
@@ -66,9 +68,13 @@ def _p(values: list[float]) -> dict[str, float]:
 def _block_ratios(tick_us: list[float], base_us: list[float]) -> dict[str, float]:
     """The ratio of medians in each block of ``BLOCK`` ticks: how much it moves within the run (min, median, max)."""
     t, b = np.asarray(tick_us), np.asarray(base_us)
-    ratios = [np.median(t[k:k + BLOCK]) / np.median(b[k:k + BLOCK]) for k in range(0, len(t) - BLOCK + 1, BLOCK)]
-    return {"min": float(np.min(ratios)), "p50": float(np.median(ratios)), "max": float(np.max(ratios)),
-            "blocks": len(ratios)}
+    ratios = [np.median(t[k : k + BLOCK]) / np.median(b[k : k + BLOCK]) for k in range(0, len(t) - BLOCK + 1, BLOCK)]
+    return {
+        "min": float(np.min(ratios)),
+        "p50": float(np.median(ratios)),
+        "max": float(np.max(ratios)),
+        "blocks": len(ratios),
+    }
 
 
 class _Baseline:
@@ -90,8 +96,18 @@ class _Baseline:
             e2e_p02_check(data, ids, length=8)
             message.decode(data, decode_choices=False)
         self.counter = (self.counter + 1) % 16
-        data = bytearray(self.rudder.encode({"RUDDER_CMD_CRC": 0, "RUDDER_CMD_COUNTER": self.counter, "RUDDER_1": 1.0,
-                                             "RUDDER_2": 1.0, "RUDDER_3": 1.0, "RUDDER_4": 1.0}))
+        data = bytearray(
+            self.rudder.encode(
+                {
+                    "RUDDER_CMD_CRC": 0,
+                    "RUDDER_CMD_COUNTER": self.counter,
+                    "RUDDER_1": 1.0,
+                    "RUDDER_2": 1.0,
+                    "RUDDER_3": 1.0,
+                    "RUDDER_4": 1.0,
+                }
+            )
+        )
         e2e_p02_protect(data, self.rudder_ids, length=8, increment_counter=False)
         self.rx.send(can.Message(arbitration_id=self.rudder.frame_id, data=data, is_extended_id=False))
 
@@ -100,8 +116,11 @@ class _Baseline:
         self.tx.shutdown()
 
 
-def tick_cost(ticks: int = 20000, settings: config.ControllerSettings | None = None,
-              progress: Callable[[float], None] | None = None) -> dict[str, object]:
+def tick_cost(
+    ticks: int = 20000,
+    settings: config.ControllerSettings | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> dict[str, object]:
     """The tick against the bare baseline, interleaved, and the parts of the tick."""
     settings = settings or config.build(rudder_limit_deg=40.95, rudder_rate_limit_deg_s=1e4)
     node = ControllerNode(can.Bus(interface="virtual", channel="bench-tick"), settings)
@@ -157,18 +176,32 @@ def tick_cost(ticks: int = 20000, settings: config.ControllerSettings | None = N
         b.shutdown()
     base.close()
     tick, baseline = _p(tick_us[WARM_UP:]), _p(base_us[WARM_UP:])
-    return {"ticks": ticks, "state": state, "tick_us": tick, "baseline_us": baseline,
-            "ratio": tick["p50"] / baseline["p50"], "ratio_blocks": _block_ratios(tick_us[WARM_UP:], base_us[WARM_UP:]),
-            "baseline": BASELINE, "parts_us": {k: float(np.median(v[WARM_UP:])) for k, v in parts.items()}}
+    return {
+        "ticks": ticks,
+        "state": state,
+        "tick_us": tick,
+        "baseline_us": baseline,
+        "ratio": tick["p50"] / baseline["p50"],
+        "ratio_blocks": _block_ratios(tick_us[WARM_UP:], base_us[WARM_UP:]),
+        "baseline": BASELINE,
+        "parts_us": {k: float(np.median(v[WARM_UP:])) for k, v in parts.items()},
+    }
 
 
-def _alternating(extras: tuple[dict[str, object], dict[str, object]], reference: Reference, ticks: int, name: str,
-                 progress: Callable[[float], None] | None) -> tuple[list[list[float]], list[ControllerNode], list[int]]:
+def _alternating(
+    extras: tuple[dict[str, object], dict[str, object]],
+    reference: Reference,
+    ticks: int,
+    name: str,
+    progress: Callable[[float], None] | None,
+) -> tuple[list[list[float]], list[ControllerNode], list[int]]:
     """Two controllers in one loop, fed the same frames, their ticks alternating in order, in thread CPU time: the
     cost of each tick, the nodes, and how many ticks each ran an excitation."""
     base = {"rudder_limit_deg": 40.95, "rudder_rate_limit_deg_s": 1e4}
-    nodes = [ControllerNode(can.Bus(interface="virtual", channel=f"bench-{name}-{i}"), config.build(**base, **extra))
-             for i, extra in enumerate(extras)]
+    nodes = [
+        ControllerNode(can.Bus(interface="virtual", channel=f"bench-{name}-{i}"), config.build(**base, **extra))
+        for i, extra in enumerate(extras)
+    ]
     plants = [can.Bus(interface="virtual", channel=f"bench-{name}-{i}") for i in range(2)]
     encoders = [Encoder(), Encoder()]
     for bus, e, node in zip(plants, encoders, nodes, strict=True):
@@ -183,7 +216,7 @@ def _alternating(extras: tuple[dict[str, object], dict[str, object]], reference:
             bus.send(e.encode_can(YawSetpoint(round(yaw, 3), round(10.0 * np.cos(k * 1e-3), 3), round(-yaw, 3))))
             bus.send(e.encode_can(YawFeedback(round(0.9 * yaw, 4), 0.0, VALID)))
         t += nodes[0].settings.period_s
-        for i in ((0, 1) if k % 2 == 0 else (1, 0)):
+        for i in (0, 1) if k % 2 == 0 else (1, 0):
             c0 = time.thread_time()
             nodes[i].drain(t)
             nodes[i].step(t)
@@ -201,36 +234,62 @@ def _alternating(extras: tuple[dict[str, object], dict[str, object]], reference:
     return cost_us, nodes, active
 
 
-def sysid_cost(ticks: int = 20000, signal: str = "chirp",
-               progress: Callable[[float], None] | None = None) -> dict[str, object]:
+def sysid_cost(
+    ticks: int = 20000, signal: str = "chirp", progress: Callable[[float], None] | None = None
+) -> dict[str, object]:
     """The tick with a system-identification excitation running against the same tick without one."""
     exc = {"sysid_signal": signal, "sysid_start_s": 0.0, "sysid_duration_s": 409.5}  # runs for all the ticks
     cost_us, nodes, active = _alternating(({}, exc), Reference.SETPOINT, ticks, "sysid", progress)
     without, with_ = _p(cost_us[0][WARM_UP:]), _p(cost_us[1][WARM_UP:])
-    return {"signal": signal, "ticks": ticks, "states": [n.core.state.name for n in nodes],
-            "ticks_with_excitation": active[1], "tick_us": without, "tick_sysid_us": with_,
-            "ratio": with_["p50"] / without["p50"]}
+    return {
+        "signal": signal,
+        "ticks": ticks,
+        "states": [n.core.state.name for n in nodes],
+        "ticks_with_excitation": active[1],
+        "tick_us": without,
+        "tick_sysid_us": with_,
+        "ratio": with_["p50"] / without["p50"],
+    }
 
 
-def law_cost(ticks: int = 20000, laws: tuple[str, str] = ("tde-ismc-smooth", "tde-preview"),
-             progress: Callable[[float], None] | None = None, reference: Reference = Reference.C) -> dict[str, object]:
+def law_cost(
+    ticks: int = 20000,
+    laws: tuple[str, str] = ("tde-ismc-smooth", "tde-preview"),
+    progress: Callable[[float], None] | None = None,
+    reference: Reference = Reference.C,
+) -> dict[str, object]:
     """Two laws' ticks against each other, the controller generating reference (c) (CTRL_CMD REFERENCE C: the
     preview law follows its plan, made before the first tick, ``plan_references``), or with ``Reference.SETPOINT``
     on the streamed sine setpoints (tde-preview then runs the smooth law and the sine tracking both): p50 and p99 of
     each, their ratios."""
-    cost_us, nodes, _ = _alternating(tuple({"law": law, "plan_references": "c"} for law in laws),  # type: ignore
-                                     reference, ticks, f"laws-{reference.name}", progress)
+    cost_us, nodes, _ = _alternating(
+        tuple({"law": law, "plan_references": "c"} for law in laws),  # type: ignore
+        reference,
+        ticks,
+        f"laws-{reference.name}",
+        progress,
+    )
     a, b = _p(cost_us[0][WARM_UP:]), _p(cost_us[1][WARM_UP:])
-    return {"laws": list(laws), "reference": reference.name, "ticks": ticks,
-            "states": [n.core.state.name for n in nodes],
-            "tick_us": {laws[0]: a, laws[1]: b}, "ratio_p50": b["p50"] / a["p50"], "ratio_p99": b["p99"] / a["p99"]}
+    return {
+        "laws": list(laws),
+        "reference": reference.name,
+        "ticks": ticks,
+        "states": [n.core.state.name for n in nodes],
+        "tick_us": {laws[0]: a, laws[1]: b},
+        "ratio_p50": b["p50"] / a["p50"],
+        "ratio_p99": b["p99"] / a["p99"],
+    }
 
 
 SWITCHES = (Reference.A, Reference.D, Reference.B)  # from (c), planned at start-up
 
 
-def switch_stall(switches: tuple[Reference, ...] = SWITCHES, latency_s: float = 1.0, hold_s: float = 0.2,
-                 progress: Callable[[float], None] | None = None) -> dict[str, object]:
+def switch_stall(
+    switches: tuple[Reference, ...] = SWITCHES,
+    latency_s: float = 1.0,
+    hold_s: float = 0.2,
+    progress: Callable[[float], None] | None = None,
+) -> dict[str, object]:
     """tde-preview TRACKING a generated (c) (planned before READY=1), then a CTRL_CMD switching the generated
     reference to each of ``switches`` in turn, each plan made by the planner service (a worker process) off the
     task: the task's ticks on 1 ms deadlines (``time.sleep`` to each), wall time of ``drain`` + ``step``
@@ -242,8 +301,13 @@ def switch_stall(switches: tuple[Reference, ...] = SWITCHES, latency_s: float = 
     from firmware_py.control.laws import make_plans, reference_plans
     from firmware_py.control.references import get_reference
 
-    settings = config.build(law="tde-preview", plan_references="c", plan_latency_s=latency_s,
-                            rudder_limit_deg=40.95, rudder_rate_limit_deg_s=1e4)
+    settings = config.build(
+        law="tde-preview",
+        plan_references="c",
+        plan_latency_s=latency_s,
+        rudder_limit_deg=40.95,
+        rudder_rate_limit_deg_s=1e4,
+    )
     node = ControllerNode(can.Bus(interface="virtual", channel="bench-switch"), settings)
     plant = can.Bus(interface="virtual", channel="bench-switch")
     enc = Encoder()
@@ -284,8 +348,14 @@ def switch_stall(switches: tuple[Reference, ...] = SWITCHES, latency_s: float = 
         taken = len(ticks_us)
         ticks_us += [tick() for _ in range(round(hold_s / period))]
         all_us += ticks_us
-        rows.append({"reference": spec.name, "ticks_to_plan": taken, "longest_tick_us": max(ticks_us),
-                     "state": node.core.state.name})
+        rows.append(
+            {
+                "reference": spec.name,
+                "ticks_to_plan": taken,
+                "longest_tick_us": max(ticks_us),
+                "state": node.core.state.name,
+            }
+        )
         if progress is not None:
             progress((i + 1) / len(switches))
     node.shutdown()
@@ -298,10 +368,20 @@ def switch_stall(switches: tuple[Reference, ...] = SWITCHES, latency_s: float = 
         make_plans(request)  # type: ignore[arg-type]
         qp_s[reference.name.lower()] = time.perf_counter() - c0
     a = np.asarray(all_us)
-    return {"switches": rows, "latency_s": latency_s, "ticks": len(all_us), "longest_tick_us": float(a.max()),
-            "tick_us": {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}, "qp_s": qp_s,
-            "without_switch": {"ticks": len(quiet_us), "longest_tick_us": float(np.max(quiet_us)),
-                               "p50": float(np.percentile(quiet_us, 50)), "p99": float(np.percentile(quiet_us, 99))}}
+    return {
+        "switches": rows,
+        "latency_s": latency_s,
+        "ticks": len(all_us),
+        "longest_tick_us": float(a.max()),
+        "tick_us": {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))},
+        "qp_s": qp_s,
+        "without_switch": {
+            "ticks": len(quiet_us),
+            "longest_tick_us": float(np.max(quiet_us)),
+            "p50": float(np.percentile(quiet_us, 50)),
+            "p99": float(np.percentile(quiet_us, 99)),
+        },
+    }
 
 
 def profile_cost(ticks: int = 20000, progress: Callable[[float], None] | None = None) -> dict[str, object]:
@@ -313,8 +393,9 @@ def profile_cost(ticks: int = 20000, progress: Callable[[float], None] | None = 
     base = {"rudder_limit_deg": 40.95, "rudder_rate_limit_deg_s": 1e4}
     dronecan = {"actuators": "dronecan", "attitude": "dronecan", "actuator_rate_hz": 1000.0}
     settings = [config.build(**base), config.build(**base, **dronecan)]
-    nodes = [ControllerNode(can.Bus(interface="virtual", channel=f"bench-profile-{i}"), s)
-             for i, s in enumerate(settings)]
+    nodes = [
+        ControllerNode(can.Bus(interface="virtual", channel=f"bench-profile-{i}"), s) for i, s in enumerate(settings)
+    ]
     plants = [can.Bus(interface="virtual", channel=f"bench-profile-{i}") for i in range(2)]
     encoders = [Encoder(), Encoder()]
     ahrs = link_for(PLANT, settings[1])
@@ -332,7 +413,7 @@ def profile_cost(ticks: int = 20000, progress: Callable[[float], None] | None = 
         for can_id, data in ahrs.frames(fb) or ():
             plants[1].send(can.Message(arbitration_id=can_id, data=data, is_extended_id=True))
         t += nodes[0].settings.period_s
-        for i in ((0, 1) if k % 2 == 0 else (1, 0)):
+        for i in (0, 1) if k % 2 == 0 else (1, 0):
             c0 = time.thread_time()
             nodes[i].drain(t)
             nodes[i].step(t)
@@ -347,10 +428,15 @@ def profile_cost(ticks: int = 20000, progress: Callable[[float], None] | None = 
     for b in (*plants, *(n.endpoint.bus for n in nodes)):
         b.shutdown()
     a, b = _p(cost_us[0][WARM_UP:]), _p(cost_us[1][WARM_UP:])
-    return {"ticks": ticks, "states": [n.core.state.name for n in nodes], "tick_us": {"dbc": a, "dronecan": b},
-            "ratio_p50": b["p50"] / a["p50"], "ratio_p99": b["p99"] / a["p99"],
-            "array_commands_sent": nodes[1].endpoint.link.commands_sent,  # type: ignore[union-attr]
-            "solutions_accepted": nodes[1].endpoint.link.attitude.transfers}  # type: ignore[union-attr]
+    return {
+        "ticks": ticks,
+        "states": [n.core.state.name for n in nodes],
+        "tick_us": {"dbc": a, "dronecan": b},
+        "ratio_p50": b["p50"] / a["p50"],
+        "ratio_p99": b["p99"] / a["p99"],
+        "array_commands_sent": nodes[1].endpoint.link.commands_sent,  # type: ignore[union-attr]
+        "solutions_accepted": nodes[1].endpoint.link.attitude.transfers,
+    }  # type: ignore[union-attr]
 
 
 def realtime(seconds: float, settings: config.ControllerSettings | None = None) -> dict[str, object]:
@@ -359,12 +445,22 @@ def realtime(seconds: float, settings: config.ControllerSettings | None = None) 
     node = ControllerNode(can.Bus(interface="virtual", channel="bench-rt"), settings, autostart=True)
     summary: Summary = node.run("timer", seconds)
     lat = Summary.percentiles(summary.lateness_us)
-    return {"seconds": seconds, "rate_hz": settings.rate_hz, "ticks": summary.ticks, "overruns": summary.overruns,
-            "lateness_us": {"p50": lat["p50"], "p99": lat["p99"], "max": lat["max"]}}
+    return {
+        "seconds": seconds,
+        "rate_hz": settings.rate_hz,
+        "ticks": summary.ticks,
+        "overruns": summary.overruns,
+        "lateness_us": {"p50": lat["p50"], "p99": lat["p99"], "max": lat["max"]},
+    }
 
 
-def run(ticks: int, realtime_s: float, rate_hz: float = 1000.0, progress: Callable[[float], None] | None = None,
-        settings: config.ControllerSettings | None = None) -> dict[str, object]:
+def run(
+    ticks: int,
+    realtime_s: float,
+    rate_hz: float = 1000.0,
+    progress: Callable[[float], None] | None = None,
+    settings: config.ControllerSettings | None = None,
+) -> dict[str, object]:
     """The whole benchmark: ``duav bench --json`` prints this object."""
     settings = settings or config.build()
     out = tick_cost(ticks, progress=progress)
@@ -380,9 +476,14 @@ def run(ticks: int, realtime_s: float, rate_hz: float = 1000.0, progress: Callab
 CROSSOVER_SIZES = (1, 4, 8, 12, 16, 20, 24, 32, 64)
 
 
-def crossover(sizes: tuple[int, ...] = CROSSOVER_SIZES, laws: tuple[str, ...] | None = None,
-              plants: tuple[str, ...] = ("paper", "realistic"), n_steps: int = 2000, repeats: int = 3,
-              progress: Callable[[float], None] | None = None) -> list[dict[str, object]]:
+def crossover(
+    sizes: tuple[int, ...] = CROSSOVER_SIZES,
+    laws: tuple[str, ...] | None = None,
+    plants: tuple[str, ...] = ("paper", "realistic"),
+    n_steps: int = 2000,
+    repeats: int = 3,
+    progress: Callable[[float], None] | None = None,
+) -> list[dict[str, object]]:
     """Per plant, law and batch size B: the seconds per step of the batch on floats and on arrays (the best of
     ``repeats``, wall clock), and their ratio arrays / floats (above 1: floats win)."""
     from firmware_py.control.references import REFERENCES
@@ -395,8 +496,14 @@ def crossover(sizes: tuple[int, ...] = CROSSOVER_SIZES, laws: tuple[str, ...] | 
     rows: list[dict[str, object]] = []
     cases = [(p, law, b) for p in plants for law in (laws or LAW_NAMES) for b in sizes]
     for floats in (True, False):  # warm-up: the discretisation's import, the first calls
-        closed_loop(cases[0][1], [REFERENCES["a"]], plant_params("paper"), sim_settings(plant_params("paper")),
-                    n_steps=10, floats=floats)
+        closed_loop(
+            cases[0][1],
+            [REFERENCES["a"]],
+            plant_params("paper"),
+            sim_settings(plant_params("paper")),
+            n_steps=10,
+            floats=floats,
+        )
     for i, (plant, law, b) in enumerate(cases):
         params = plant_params(plant)
         settings = sim_settings(params)
@@ -411,8 +518,16 @@ def crossover(sizes: tuple[int, ...] = CROSSOVER_SIZES, laws: tuple[str, ...] | 
                 closed_loop(law, specs, params, settings, n_steps=n_steps, faults=faults, floats=floats)
                 times.append(time.perf_counter() - t0)
             best[floats] = min(times) / n_steps
-        rows.append({"plant": plant, "law": law, "batch": b, "floats_us_per_step": best[True] * 1e6,
-                     "arrays_us_per_step": best[False] * 1e6, "arrays_over_floats": best[False] / best[True]})
+        rows.append(
+            {
+                "plant": plant,
+                "law": law,
+                "batch": b,
+                "floats_us_per_step": best[True] * 1e6,
+                "arrays_us_per_step": best[False] * 1e6,
+                "arrays_over_floats": best[False] / best[True],
+            }
+        )
         if progress is not None:
             progress((i + 1) / len(cases))
     return rows

@@ -54,24 +54,47 @@ class Bound:
 
     def as_dict(self) -> dict[str, object]:
         m = self.metrics
-        return {"reference": self.reference, "plant": self.plant, "tv_budget_deg": self.tv_budget_deg,
-                "block_s": self.block_s, "rmse_deg": m.rmse, "control_tv_deg": m.control_tv,
-                "saturated_share": m.saturated_share, "max_abs_error_deg": m.max_abs_error, "horizon_s": m.horizon_s,
-                "solver_status": self.solver_status, "solve_s": self.solve_s}
+        return {
+            "reference": self.reference,
+            "plant": self.plant,
+            "tv_budget_deg": self.tv_budget_deg,
+            "block_s": self.block_s,
+            "rmse_deg": m.rmse,
+            "control_tv_deg": m.control_tv,
+            "saturated_share": m.saturated_share,
+            "max_abs_error_deg": m.max_abs_error,
+            "horizon_s": m.horizon_s,
+            "solver_status": self.solver_status,
+            "solve_s": self.solve_s,
+        }
 
 
 def ideal_sensor(params: PlantParams) -> PlantParams:
     """The plant as the bound sees it: no IMU noise, no feedback delay, no output quantisation."""
-    return replace(params, yaw_noise_std_deg=0.0, yaw_rate_noise_std_deg_s=0.0, transport_delay_samples=0,
-                   yaw_resolution_deg=0.0, yaw_rate_resolution_deg_s=0.0)
+    return replace(
+        params,
+        yaw_noise_std_deg=0.0,
+        yaw_rate_noise_std_deg_s=0.0,
+        transport_delay_samples=0,
+        yaw_resolution_deg=0.0,
+        yaw_rate_resolution_deg_s=0.0,
+    )
 
 
 def _finite(x: float) -> float:
     return x if math.isfinite(x) else 1e12  # the solver's "no bound" within its numerics
 
 
-def solve(spec: ReferenceSpec, params: PlantParams, *, plant: str = "", tv_budget_deg: float | None = None,
-          horizon_s: float | None = None, block_s: float = 0.01, dt_s: float = 0.001) -> Bound:
+def solve(
+    spec: ReferenceSpec,
+    params: PlantParams,
+    *,
+    plant: str = "",
+    tv_budget_deg: float | None = None,
+    horizon_s: float | None = None,
+    block_s: float = 0.01,
+    dt_s: float = 0.001,
+) -> Bound:
     """The bound for reference ``spec`` on plant ``params`` (see the module docstring)."""
     import clarabel
     import scipy.sparse as sp
@@ -118,7 +141,7 @@ def solve(spec: ReferenceSpec, params: PlantParams, *, plant: str = "", tv_budge
         for a in range(4):
             for b in range(a, 4):  # Clarabel takes the upper triangle
                 pr.append(idx[a]), pc.append(idx[b]), pv.append(hess[a, b])
-        target = r[j * n_sub:(j + 1) * n_sub]
+        target = r[j * n_sub : (j + 1) * n_sub]
         q[idx] += -2.0 * cost.T @ target
     p_mat = sp.csc_matrix((pv, (pr, pc)), shape=(nz, nz))
     ar, ac, av, rhs = [], [], [], []
@@ -155,12 +178,22 @@ def solve(spec: ReferenceSpec, params: PlantParams, *, plant: str = "", tv_budge
     status = str(solution.status)
     if "Solved" not in status:
         raise RuntimeError(f"the bound's programme was not solved: {status}")
-    command = np.repeat(np.asarray(solution.x)[nx:nx + nu], n_sub)[:n]
+    command = np.repeat(np.asarray(solution.x)[nx : nx + nu], n_sub)[:n]
     return _evaluate(spec, params, plant, tv_budget_deg, block_s, command, r[:n], dt_s, status, solve_s)
 
 
-def _evaluate(spec: ReferenceSpec, params: PlantParams, plant: str, tv_budget_deg: float | None, block_s: float,
-              command: Array, yaw_ref: Array, dt_s: float, status: str, solve_s: float) -> Bound:
+def _evaluate(
+    spec: ReferenceSpec,
+    params: PlantParams,
+    plant: str,
+    tv_budget_deg: float | None,
+    block_s: float,
+    command: Array,
+    yaw_ref: Array,
+    dt_s: float,
+    status: str,
+    solve_s: float,
+) -> Bound:
     """Run the command through the plant (its servo limits act on it) and score what it does."""
     vehicle = YawPlant(ideal_sensor(params), dt_s)
     yaw = np.empty(len(command))

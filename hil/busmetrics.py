@@ -52,13 +52,14 @@ class BusReport:
     def text(self) -> str:
         def f(x: float | None, d: int = 4) -> str:
             return "-" if x is None else f"{x:.{d}f}"
+
         lines = [
             f"samples {self.samples} ({'lockstep' if self.lockstep else 'real time'}), horizon {self.horizon_s:.3f} s",
             f"RMSE {f(self.rmse_measured)} deg, ITAE {f(self.itae_measured)} deg*s^2, "
             f"IAE {f(self.iae_measured)} deg*s, "
             f"max|e| {f(self.max_abs_error_measured)} deg, control TV {f(self.control_tv, 1)} deg",
-            "frames: " + ", ".join(f"{k} {v} ({self.rates_hz.get(k, 0):.0f} Hz)"
-                                   for k, v in sorted(self.frames.items())),
+            "frames: "
+            + ", ".join(f"{k} {v} ({self.rates_hz.get(k, 0):.0f} Hz)" for k, v in sorted(self.frames.items())),
             "E2E/decode rejections: " + (", ".join(f"{k} {v}" for k, v in sorted(self.e2e_errors.items())) or "none"),
             "feedback->command latency: " + (", ".join(f"{k} {v:.0f} us" for k, v in self.latency_us.items()) or "-"),
             f"controller states: {' -> '.join(self.controller_states) or '-'}; CTRL_STATUS rejected frames "

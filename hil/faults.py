@@ -85,8 +85,7 @@ def _floats(text: str, n: int, name: str) -> list[float]:
 
 def _window(name: str, t0: float, dur: float, value: str) -> tuple[float, float]:
     if not (0 <= t0 <= MAX_TIME_S and 0 < dur <= MAX_TIME_S):
-        raise ValueError(f"fault {name}: need 0 <= T0 <= {MAX_TIME_S:g} s and 0 < DUR <= {MAX_TIME_S:g} s, "
-                         f"got {value}")
+        raise ValueError(f"fault {name}: need 0 <= T0 <= {MAX_TIME_S:g} s and 0 < DUR <= {MAX_TIME_S:g} s, got {value}")
     return t0, dur
 
 
@@ -111,8 +110,9 @@ def parse(flags: list[str]) -> Faults:
         elif name == "stuck":
             i, deg = _floats(value, 2, name)
             if i not in (1, 2, 3, 4) or not -rudder_range <= deg <= rudder_range:
-                raise ValueError(f"fault stuck: rudder must be 1..4 and the angle within ±{rudder_range:g} deg, "
-                                 f"got {value}")
+                raise ValueError(
+                    f"fault stuck: rudder must be 1..4 and the angle within ±{rudder_range:g} deg, got {value}"
+                )
             kw["stuck_rudder"], kw["stuck_rudder_deg"] = int(i) - 1, deg
         elif name == "noise":
             t0, dur, std = _floats(value, 3, name)

@@ -87,9 +87,15 @@ COARSE_TOLERANCE, FINE_TOLERANCE = 1e-6, 1e-10  # the delay search, then the bes
 VALID = int(FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID)
 PARAMETERS = ("k", "q", "p", "rudder_lag_s")
 #: the configuration keys an estimate sets (``--write-config``), by the estimate's name
-CONFIG_KEYS = {"k": "k_deg_s2_per_deg", "q": "q_per_s", "p": "p_per_s2", "rudder_lag_s": "rudder_lag_s",
-               "delay_samples": "feedback_delay_samples", "yaw_noise_deg": "yaw_noise_deg",
-               "yaw_rate_noise_deg_s": "yaw_rate_noise_deg_s"}
+CONFIG_KEYS = {
+    "k": "k_deg_s2_per_deg",
+    "q": "q_per_s",
+    "p": "p_per_s2",
+    "rudder_lag_s": "rudder_lag_s",
+    "delay_samples": "feedback_delay_samples",
+    "yaw_noise_deg": "yaw_noise_deg",
+    "yaw_rate_noise_deg_s": "yaw_rate_noise_deg_s",
+}
 
 
 class IdentifyError(ValueError):
@@ -116,6 +122,7 @@ class Record:
 
 
 # --- reading a log ----------------------------------------------------------------------------------------------
+
 
 def time_ordered(frames: Iterable[can.Message], window_s: float = REORDER_WINDOW_S) -> Iterator[can.Message]:
     """``frames`` in timestamp order (ties in log order), reordered within ``window_s``: a log records frames as its
@@ -179,8 +186,9 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
         elif spans and spans[-1][0] > 0:
             dt = spans[-1][1] / spans[-1][0]
         else:
-            raise IdentifyError(f"{name} is too short: fewer than two PLANT_STATUS give its sample time "
-                                "(or pass --rate-hz)")
+            raise IdentifyError(
+                f"{name} is too short: fewer than two PLANT_STATUS give its sample time (or pass --rate-hz)"
+            )
         u, yaw, rate = u[first:], yaw[first:], rate[first:]
         index = np.arange(len(u))
         clock = "lockstep, simulated time"
@@ -212,12 +220,17 @@ def read_log(frames: Iterable[can.Message], rate_hz: float | None = None, name: 
     commanded = int(np.argmax(np.isfinite(grid_u)))  # the first sample with a RUDDER_CMD before it
     grid_u = _hold(grid_u)
     sample_of = index if not lockstep else np.arange(len(u))
-    status_samples = [(int(sample_of[min(i, len(sample_of) - 1)]) if i < len(sample_of) else n, s, a)
-                      for i, s, a in statuses]
+    status_samples = [
+        (int(sample_of[min(i, len(sample_of) - 1)]) if i < len(sample_of) else n, s, a) for i, s, a in statuses
+    ]
     window, source = _window(status_samples, grid_u, commanded, n, dt, name)
-    if (window[1] - window[0]) * dt < MIN_WINDOW_S or np.sum(np.isfinite(grid_yaw[window[0]:window[1]])) < MIN_SAMPLES:
-        raise IdentifyError(f"{name} is too short: {source} spans {(window[1] - window[0]) * dt:.3g} s of samples, "
-                            f"at least {MIN_WINDOW_S:g} s and {MIN_SAMPLES} feedback frames are needed")
+    if (window[1] - window[0]) * dt < MIN_WINDOW_S or np.sum(
+        np.isfinite(grid_yaw[window[0] : window[1]])
+    ) < MIN_SAMPLES:
+        raise IdentifyError(
+            f"{name} is too short: {source} spans {(window[1] - window[0]) * dt:.3g} s of samples, "
+            f"at least {MIN_WINDOW_S:g} s and {MIN_SAMPLES} feedback frames are needed"
+        )
     return Record(dt, grid_u, grid_yaw, grid_rate, window, lockstep, source, band, clock)
 
 
@@ -249,12 +262,14 @@ def _hold(x: Array) -> Array:
     return np.where(np.isfinite(out), out, 0.0)
 
 
-def _window(statuses: list[tuple[int, CtrlState, bool]], u: Array, first: int, n: int, dt: float,
-            name: str) -> tuple[tuple[int, int], str]:
+def _window(
+    statuses: list[tuple[int, CtrlState, bool]], u: Array, first: int, n: int, dt: float, name: str
+) -> tuple[tuple[int, int], str]:
     if not statuses:  # another controller, or an open-loop test: the whole log from the first command
         if np.ptp(u[first:]) == 0:
-            raise IdentifyError(f"{name} has no excitation: its RUDDER_CMD never changes (and no CTRL_STATUS "
-                                "reports SYSID_ACTIVE)")
+            raise IdentifyError(
+                f"{name} has no excitation: its RUDDER_CMD never changes (and no CTRL_STATUS reports SYSID_ACTIVE)"
+            )
         return (first, n), "the log (no CTRL_STATUS: the whole of it)"
     state = np.empty(n, dtype=object)
     active = np.zeros(n, dtype=bool)
@@ -263,8 +278,10 @@ def _window(statuses: list[tuple[int, CtrlState, bool]], u: Array, first: int, n
     for (i, s, a), (j, _, _) in itertools.pairwise(marks):
         state[i:j], active[i:j] = s, a
     if not active.any():
-        raise IdentifyError(f"{name} has no excitation: no CTRL_STATUS reports SYSID_ACTIVE (request one, e.g. "
-                            "duav hil --sysid chirp:amplitude_deg=5,duration_s=20 --log run.log)")
+        raise IdentifyError(
+            f"{name} has no excitation: no CTRL_STATUS reports SYSID_ACTIVE (request one, e.g. "
+            "duav hil --sysid chirp:amplitude_deg=5,duration_s=20 --log run.log)"
+        )
     start = int(np.argmax(active))
     end = start + int(np.argmax(~active[start:])) if not active[start:].all() else n
     tracking = state == CtrlState.TRACKING
@@ -283,11 +300,20 @@ def record_from_trajectories(dt_s: float, sent_deg: Array, yaw_deg: Array, yaw_r
     """The record of a simulated run (``hil.sim.closed_loop``, one run of its batch), on the grid of a lockstep log:
     the command in effect at sample k is the one sent at k - 1 (the four rudders alike)."""
     u = np.concatenate(([0.0], N_RUDDERS * np.asarray(sent_deg, dtype=float)[:-1]))
-    return Record(dt_s, u, np.asarray(yaw_deg, dtype=float), np.asarray(yaw_rate_deg_s, dtype=float),
-                  (0, len(u)), True, "the simulated run", clock="simulated time")
+    return Record(
+        dt_s,
+        u,
+        np.asarray(yaw_deg, dtype=float),
+        np.asarray(yaw_rate_deg_s, dtype=float),
+        (0, len(u)),
+        True,
+        "the simulated run",
+        clock="simulated time",
+    )
 
 
 # --- the model --------------------------------------------------------------------------------------------------
+
 
 def zoh(k: float, q: float, p: float, lag_s: float, dt_s: float) -> tuple[Array, Array]:
     """(Ad, Bd) of one channel: the plant's own discretisation (``hil.plant.channel_matrices``, scipy's matrix
@@ -325,8 +351,9 @@ def simulate(theta: Array, dt_s: float, v: Array) -> tuple[Array, Array]:
     return yaw, rate
 
 
-def frequency_response(k: float, q: float, p: float, lag_s: float, delay_samples: int, dt_s: float,
-                       f_hz: Array) -> Array:
+def frequency_response(
+    k: float, q: float, p: float, lag_s: float, delay_samples: int, dt_s: float, f_hz: Array
+) -> Array:
     """The model's yaw rate per deg of u (the sum of the four rudders) at ``f_hz``: s K e^(-s d dt) /
     ((T s + 1)(s² - Q s - P)) (the continuous lag and plant; the delay as a pure delay)."""
     s = 2j * np.pi * np.asarray(f_hz, dtype=float)
@@ -334,6 +361,7 @@ def frequency_response(k: float, q: float, p: float, lag_s: float, delay_samples
 
 
 # --- the fit ----------------------------------------------------------------------------------------------------
+
 
 @dataclass
 class Estimate:
@@ -368,17 +396,24 @@ class Estimate:
     def as_dict(self) -> dict[str, object]:
         d: dict[str, object] = {n: {"value": self.value(n), "stderr": self.stderr[n]} for n in PARAMETERS}
         margin = self.delay_margin_chi2()
-        d.update({
-            "delay_samples": self.delay_samples,
-            "yaw_noise_deg": self.yaw_noise_deg,
-            "yaw_rate_noise_deg_s": self.yaw_rate_noise_deg_s,
-            "validation": self.validation,
-            "delay_chi2_margin": margin if math.isfinite(margin) else None,
-            "dt_s": self.dt_s, "window_s": list(self.window_s), "samples": self.samples, "lockstep": self.lockstep,
-            "clock": self.clock,
-            "window": self.source, "poorly_identified": self.poorly_identified, "notes": self.notes,
-            "equivalent_models": self.equivalent_models,
-        })
+        d.update(
+            {
+                "delay_samples": self.delay_samples,
+                "yaw_noise_deg": self.yaw_noise_deg,
+                "yaw_rate_noise_deg_s": self.yaw_rate_noise_deg_s,
+                "validation": self.validation,
+                "delay_chi2_margin": margin if math.isfinite(margin) else None,
+                "dt_s": self.dt_s,
+                "window_s": list(self.window_s),
+                "samples": self.samples,
+                "lockstep": self.lockstep,
+                "clock": self.clock,
+                "window": self.source,
+                "poorly_identified": self.poorly_identified,
+                "notes": self.notes,
+                "equivalent_models": self.equivalent_models,
+            }
+        )
         return d
 
     def delay_margin_chi2(self) -> float:
@@ -392,16 +427,19 @@ class Estimate:
             rel = f"{100 * se / abs(v):.2g} %" if v else "-"
             flag = "  NOT IDENTIFIED by this excitation" if name in self.poorly_identified else ""
             return f"  {label:14s} {v:12.6g} {unit:8s} ± {se:.3g} ({rel}){flag}"
+
         v = self.validation
         lines = [
             f"window: {self.source}, {self.window_s[0]:.3f}..{self.window_s[1]:.3f} s, {self.samples} samples at "
             f"{1 / self.dt_s:g} Hz ({self.clock})",
             "model psi'' = K delta + Q psi' + P psi, T_delta delta' = (sum of the four rudders) - delta (eq. (1)):",
-            row("k", "K", "1/s²"), row("q", "Q", "1/s"), row("p", "P", "1/s²"),
+            row("k", "K", "1/s²"),
+            row("q", "Q", "1/s"),
+            row("p", "P", "1/s²"),
             row("rudder_lag_s", "T_delta", "s"),
             f"  {'delay':14s} {self.delay_samples:12d} samples  (the runner-up fits worse by chi² "
-            f"{self.delay_margin_chi2():.4g})" + ("  NOT IDENTIFIED by this excitation"
-                                                  if "delay_samples" in self.poorly_identified else ""),
+            f"{self.delay_margin_chi2():.4g})"
+            + ("  NOT IDENTIFIED by this excitation" if "delay_samples" in self.poorly_identified else ""),
             f"  {'yaw noise':14s} {self.yaw_noise_deg:12.4g} deg",
             f"  {'yaw-rate noise':14s} {self.yaw_rate_noise_deg_s:12.4g} deg/s",
             f"validation on the {v['samples']:.0f} held-out samples (every {HOLD_OUT_EVERY}th {BLOCK_S:g} s block): "
@@ -452,7 +490,7 @@ def _start_values(rec: Record, max_delay: int, mask: Array) -> tuple[Array, int]
     for lag in LAG_GRID_S:
         delta_all = _lag_filter(v_all, float(lag), dt)
         for d in range(max_delay + 1):
-            int_delta = np.cumsum(delta_all[max_delay - d:len(delta_all) - d]) * dt
+            int_delta = np.cumsum(delta_all[max_delay - d : len(delta_all) - d]) * dt
             regressors = np.stack([np.ones(int(rows.sum())), int_delta[rows], yaw[rows], int_yaw[rows]], axis=1)
             coef, *_ = np.linalg.lstsq(regressors, rate[rows], rcond=None)
             cost = float(np.sum((regressors @ coef - rate[rows]) ** 2))
@@ -493,8 +531,9 @@ class _Fit:
         return (math.sqrt(self.ssr[0] / max(1, self.counts[0])), math.sqrt(self.ssr[1] / max(1, self.counts[1])))
 
 
-def _fit_delay(rec: Record, d: int, mask: Array, sigma: tuple[float, float], theta0: Array,
-               tolerance: float = FINE_TOLERANCE) -> _Fit:
+def _fit_delay(
+    rec: Record, d: int, mask: Array, sigma: tuple[float, float], theta0: Array, tolerance: float = FINE_TOLERANCE
+) -> _Fit:
     from scipy.optimize import least_squares
 
     i0, i1 = rec.window
@@ -505,13 +544,23 @@ def _fit_delay(rec: Record, d: int, mask: Array, sigma: tuple[float, float], the
     def residuals(phi: Array) -> Array:  # phi: theta with ln T_delta for T_delta (which stays positive)
         theta = np.concatenate((phi[:3], [math.exp(min(phi[3], 50.0))], phi[4:]))
         y_hat, r_hat = simulate(theta, rec.dt_s, v)
-        return np.concatenate(((yaw[use_yaw] - y_hat[use_yaw]) / sigma[0], (rate[use_rate] - r_hat[use_rate])
-                               / sigma[1]))
+        return np.concatenate(
+            ((yaw[use_yaw] - y_hat[use_yaw]) / sigma[0], (rate[use_rate] - r_hat[use_rate]) / sigma[1])
+        )
 
     phi0 = np.concatenate((theta0[:3], [math.log(max(float(theta0[3]), 1e-6))], theta0[4:]))
     with np.errstate(all="ignore"):  # MINPACK's Levenberg-Marquardt: its own QR, no LAPACK call per step
-        res = least_squares(residuals, phi0, method="lm", x_scale="jac", xtol=tolerance, ftol=tolerance,
-                            gtol=tolerance, max_nfev=2000, diff_step=1e-6)
+        res = least_squares(
+            residuals,
+            phi0,
+            method="lm",
+            x_scale="jac",
+            xtol=tolerance,
+            ftol=tolerance,
+            gtol=tolerance,
+            max_nfev=2000,
+            diff_step=1e-6,
+        )
     lag = math.exp(min(res.x[3], 50.0))
     theta = np.concatenate((res.x[:3], [lag], res.x[4:]))
     jac = res.jac.copy()
@@ -571,36 +620,67 @@ def fit(rec: Record, max_delay: int = MAX_DELAY_SAMPLES) -> Estimate:
     validation = {
         "samples": int(val.sum()),
         "vaf_yaw_rate_pct": _vaf(rate[val], r_hat[val]),
-        "nrmse_yaw_rate": float(np.linalg.norm(rate[val] - r_hat[val])
-                                / max(1e-300, float(np.linalg.norm(rate[val] - np.mean(rate[val]))))),
+        "nrmse_yaw_rate": float(
+            np.linalg.norm(rate[val] - r_hat[val]) / max(1e-300, float(np.linalg.norm(rate[val] - np.mean(rate[val]))))
+        ),
         "vaf_yaw_pct": _vaf(yaw[val], y_hat[val]),
         "vaf_yaw_rate_fit_pct": _vaf(rate[fit_rate], r_hat[fit_rate]),
     }
     noise = f.residual_std()
     stderr = dict(zip(PARAMETERS, (float(x) for x in se[:4]), strict=True))
-    est = Estimate(float(theta[0]), float(theta[1]), float(theta[2]), float(theta[3]), stderr, best, chi2,
-                   noise[0], noise[1], validation, (float(theta[4]), float(theta[5]), float(theta[6])),
-                   rec.dt_s, (i0 * rec.dt_s, i1 * rec.dt_s), n, rec.lockstep, rec.source, rec.band_hz, rec.clock)
+    est = Estimate(
+        float(theta[0]),
+        float(theta[1]),
+        float(theta[2]),
+        float(theta[3]),
+        stderr,
+        best,
+        chi2,
+        noise[0],
+        noise[1],
+        validation,
+        (float(theta[4]), float(theta[5]), float(theta[6])),
+        rec.dt_s,
+        (i0 * rec.dt_s, i1 * rec.dt_s),
+        n,
+        rec.lockstep,
+        rec.source,
+        rec.band_hz,
+        rec.clock,
+    )
     for name in PARAMETERS:
         if not est.stderr[name] <= POOR_RELATIVE_STDERR * abs(est.value(name)):
             est.poorly_identified.append(name)
-            est.notes.append(f"{name}: its standard error is {est.stderr[name]:.3g}, more than "
-                             f"{100 * POOR_RELATIVE_STDERR:g} % of its value {est.value(name):.4g}: the excitation is "
-                             "too poor to identify it (excite longer, larger, or down to lower frequencies)")
+            est.notes.append(
+                f"{name}: its standard error is {est.stderr[name]:.3g}, more than "
+                f"{100 * POOR_RELATIVE_STDERR:g} % of its value {est.value(name):.4g}: the excitation is "
+                "too poor to identify it (excite longer, larger, or down to lower frequencies)"
+            )
     if len(equivalent) > 1:
         est.equivalent_models = [dict(zip(PARAMETERS, (float(x) for x in m), strict=True)) for m in equivalent]
         others = "; ".join(", ".join(f"{n} {v:.4g}" for n, v in m.items()) for m in est.equivalent_models[1:])
-        est.notes.append("the vehicle's poles are real: the log cannot tell the rudder lag from them (exchanging the "
-                         f"lag with one gives the same response to the rudders: {others}); taken: the lag as the "
-                         "fastest of the three (the servo faster than the vehicle's yaw modes)")
+        est.notes.append(
+            "the vehicle's poles are real: the log cannot tell the rudder lag from them (exchanging the "
+            f"lag with one gives the same response to the rudders: {others}); taken: the lag as the "
+            "fastest of the three (the servo faster than the vehicle's yaw modes)"
+        )
     if est.delay_margin_chi2() < DELAY_MARGIN_CHI2:
         est.poorly_identified.append("delay_samples")
-        est.notes.append(f"delay_samples: the runner-up delay fits within chi² {est.delay_margin_chi2():.3g} of "
-                         f"{best}: the excitation is too poor to tell them apart (excite up to higher frequencies)")
+        est.notes.append(
+            f"delay_samples: the runner-up delay fits within chi² {est.delay_margin_chi2():.3g} of "
+            f"{best}: the excitation is too poor to tell them apart (excite up to higher frequencies)"
+        )
     if best == max_delay:
         est.notes.append(f"delay_samples: the best delay is the largest tried ({max_delay}): raise --max-delay")
-    est.series = {"t_s": (i0 + np.arange(n)) * rec.dt_s, "yaw_deg": yaw, "yaw_rate_deg_s": rate, "yaw_hat_deg": y_hat,
-                  "yaw_rate_hat_deg_s": r_hat, "u_deg": v, "held_out": held}
+    est.series = {
+        "t_s": (i0 + np.arange(n)) * rec.dt_s,
+        "yaw_deg": yaw,
+        "yaw_rate_deg_s": rate,
+        "yaw_hat_deg": y_hat,
+        "yaw_rate_hat_deg_s": r_hat,
+        "u_deg": v,
+        "held_out": held,
+    }
     return est
 
 
@@ -635,13 +715,18 @@ def _vaf(y: Array, y_hat: Array) -> float:
     return float(100.0 * (1.0 - np.var(y - y_hat) / np.var(y)))
 
 
-def identify(frames: Iterable[can.Message], rate_hz: float | None = None, max_delay: int = MAX_DELAY_SAMPLES,
-             name: str = "the log") -> Estimate:
+def identify(
+    frames: Iterable[can.Message],
+    rate_hz: float | None = None,
+    max_delay: int = MAX_DELAY_SAMPLES,
+    name: str = "the log",
+) -> Estimate:
     """Read and fit a recorded run."""
     return fit(read_log(frames, rate_hz, name), max_delay)
 
 
 # --- the controller configured from the estimate ---------------------------------------------------------------
+
 
 def configured(est: Estimate | dict[str, float], base: ControllerSettings | None = None) -> ControllerSettings:
     """``base`` (default: the defaults) with the nominal model and the smooth laws' design inputs of ``est``
@@ -659,10 +744,12 @@ def config_text(est: Estimate, log: str) -> str:
     from firmware_py.config import render_toml
 
     settings = configured(est)
-    header = (f"# duav controller configuration written by `duav identify {log} --write-config`: the nominal model\n"
-              "# ([model]) and the smooth laws' design inputs ([smooth] rudder_lag_s, feedback_delay_samples,\n"
-              "# yaw_noise_deg, yaw_rate_noise_deg_s) identified from that log; every other key is commented out at\n"
-              "# its default. Check it with `duav controller --check-config FILE`; run with `--config FILE`.\n"
-              + "".join(f"#   {n} = {est.value(n):.6g} ± {est.stderr[n]:.3g}\n" for n in PARAMETERS)
-              + f"#   validation: yaw rate VAF {est.validation['vaf_yaw_rate_pct']:.3f} % on held-out samples")
+    header = (
+        f"# duav controller configuration written by `duav identify {log} --write-config`: the nominal model\n"
+        "# ([model]) and the smooth laws' design inputs ([smooth] rudder_lag_s, feedback_delay_samples,\n"
+        "# yaw_noise_deg, yaw_rate_noise_deg_s) identified from that log; every other key is commented out at\n"
+        "# its default. Check it with `duav controller --check-config FILE`; run with `--config FILE`.\n"
+        + "".join(f"#   {n} = {est.value(n):.6g} ± {est.stderr[n]:.3g}\n" for n in PARAMETERS)
+        + f"#   validation: yaw rate VAF {est.validation['vaf_yaw_rate_pct']:.3f} % on held-out samples"
+    )
     return render_toml(settings, given=tuple(CONFIG_KEYS.values()), header=header)

@@ -57,8 +57,12 @@ class TruePlant:
     seed: int = 0
 
     def params(self) -> PlantParams:
-        return plant_params("realistic", lag_time_constant_s=self.rudder_lag_s,
-                            transport_delay_samples=self.delay_samples, seed=self.seed)
+        return plant_params(
+            "realistic",
+            lag_time_constant_s=self.rudder_lag_s,
+            transport_delay_samples=self.delay_samples,
+            seed=self.seed,
+        )
 
     def faults(self) -> Faults:
         return Faults(k_scale=self.k_scale, q_scale=self.q_scale, p_scale=self.p_scale)
@@ -66,9 +70,15 @@ class TruePlant:
     def truth(self) -> dict[str, float]:
         """What an exact estimate would be, by the names of ``hil.identify.Estimate``."""
         p = self.params()
-        return {"k": p.k_deg_s2_per_deg * self.k_scale, "q": p.q_per_s * self.q_scale, "p": p.p_per_s2 * self.p_scale,
-                "rudder_lag_s": self.rudder_lag_s, "delay_samples": self.delay_samples,
-                "yaw_noise_deg": p.yaw_noise_std_deg, "yaw_rate_noise_deg_s": p.yaw_rate_noise_std_deg_s}
+        return {
+            "k": p.k_deg_s2_per_deg * self.k_scale,
+            "q": p.q_per_s * self.q_scale,
+            "p": p.p_per_s2 * self.p_scale,
+            "rudder_lag_s": self.rudder_lag_s,
+            "delay_samples": self.delay_samples,
+            "yaw_noise_deg": p.yaw_noise_std_deg,
+            "yaw_rate_noise_deg_s": p.yaw_rate_noise_std_deg_s,
+        }
 
 
 def draw_plants(draws: int, seed: int) -> list[TruePlant]:
@@ -78,8 +88,10 @@ def draw_plants(draws: int, seed: int) -> list[TruePlant]:
     lags = rng.uniform(*LAG_RANGE_S, size=draws)
     delays = rng.integers(DELAY_RANGE[0], DELAY_RANGE[1] + 1, size=draws)
     plants = [TruePlant(seed=seed)]
-    plants += [TruePlant(float(k), float(q), float(p), float(lag), int(d), seed + 1 + i)
-               for i, ((k, q, p), lag, d) in enumerate(zip(scales, lags, delays, strict=True))]
+    plants += [
+        TruePlant(float(k), float(q), float(p), float(lag), int(d), seed + 1 + i)
+        for i, ((k, q, p), lag, d) in enumerate(zip(scales, lags, delays, strict=True))
+    ]
     return plants
 
 
@@ -88,20 +100,31 @@ def identification_run(plant: TruePlant, progress: Callable[[float], None] | Non
     params = plant.params()
     n = round((CHIRP_START_S + CHIRP.duration_s + TAIL_S) / DT_S)
     excitation = CHIRP.value(np.arange(n) * DT_S - CHIRP_START_S)
-    traj = closed_loop(LAW, [get_reference(IDENTIFY_REFERENCE)], params, sim_settings(params), n_steps=n, dt_s=DT_S,
-                       wire=True, faults=plant.faults(), excitation_deg=excitation, progress=progress)
-    rec = record_from_trajectories(DT_S, traj.rudder_deg[:, 0], traj.yaw_meas_deg[:, 0],
-                                   traj.yaw_rate_meas_deg_s[:, 0])
+    traj = closed_loop(
+        LAW,
+        [get_reference(IDENTIFY_REFERENCE)],
+        params,
+        sim_settings(params),
+        n_steps=n,
+        dt_s=DT_S,
+        wire=True,
+        faults=plant.faults(),
+        excitation_deg=excitation,
+        progress=progress,
+    )
+    rec = record_from_trajectories(DT_S, traj.rudder_deg[:, 0], traj.yaw_meas_deg[:, 0], traj.yaw_rate_meas_deg_s[:, 0])
     return fit(rec)
 
 
-def tracking_rmse(plant: TruePlant, settings: ControllerSettings,
-                  progress: Callable[[float], None] | None = None) -> dict[str, float]:
+def tracking_rmse(
+    plant: TruePlant, settings: ControllerSettings, progress: Callable[[float], None] | None = None
+) -> dict[str, float]:
     """RMSE [deg] of the true yaw of ``LAW`` with ``settings`` on each tracking reference, on the true plant."""
     specs = [get_reference(r) for r in TRACKING_REFERENCES]
     n = round(max(s.horizon_s for s in specs) / DT_S)
-    traj = closed_loop(LAW, specs, plant.params(), settings, n_steps=n, dt_s=DT_S, wire=True, faults=plant.faults(),
-                       progress=progress)
+    traj = closed_loop(
+        LAW, specs, plant.params(), settings, n_steps=n, dt_s=DT_S, wire=True, faults=plant.faults(), progress=progress
+    )
     with np.errstate(all="ignore"):
         rmse = np.sqrt(np.mean(np.square(traj.yaw_ref_deg - traj.yaw_true_deg), axis=0))
     return {r: float(x) if math.isfinite(x) else math.inf for r, x in zip(TRACKING_REFERENCES, rmse, strict=True)}
@@ -133,12 +156,18 @@ class PlantResult:
     def as_dict(self) -> dict[str, object]:
         e = self.estimate
         return {
-            "true": self.plant.truth(), "seed": self.plant.seed,
-            "estimate": {**{n: {"value": e.value(n), "stderr": e.stderr[n]} for n in PARAMETERS},
-                         "delay_samples": e.delay_samples, "yaw_noise_deg": e.yaw_noise_deg,
-                         "yaw_rate_noise_deg_s": e.yaw_rate_noise_deg_s, "validation": e.validation},
+            "true": self.plant.truth(),
+            "seed": self.plant.seed,
+            "estimate": {
+                **{n: {"value": e.value(n), "stderr": e.stderr[n]} for n in PARAMETERS},
+                "delay_samples": e.delay_samples,
+                "yaw_noise_deg": e.yaw_noise_deg,
+                "yaw_rate_noise_deg_s": e.yaw_rate_noise_deg_s,
+                "validation": e.validation,
+            },
             "relative_error": self.errors,
-            "rmse_estimate_deg": self.rmse_estimate, "rmse_true_deg": self.rmse_true,
+            "rmse_estimate_deg": self.rmse_estimate,
+            "rmse_true_deg": self.rmse_true,
             "rmse_ratio": {r: self.rmse_ratio(r) for r in TRACKING_REFERENCES},
             "passed": self.passed(),
         }
@@ -146,8 +175,10 @@ class PlantResult:
 
 def evaluate(plant: TruePlant, progress: Callable[[float], None] | None = None) -> PlantResult:
     """Identify ``plant``, then fly both configurations on it."""
+
     def part(lo: float, hi: float) -> Callable[[float], None] | None:
         return None if progress is None else (lambda f: progress(lo + (hi - lo) * f))
+
     est = identification_run(plant, part(0.0, 0.4))
     truth = plant.truth()
     errors = {n: (est.value(n) - truth[n]) / truth[n] for n in PARAMETERS}
@@ -178,43 +209,61 @@ class Campaign:
             "worst_relative_error": worst,
             "tolerance": {**TOLERANCE, "rmse": RMSE_TOLERANCE},
             "delay_exact": sum(r.delay_exact for r in rs),
-            "rmse_ratio": {ref: {"min": min(v), "max": max(v), "median": float(np.median(v))}
-                           for ref, v in ratios.items()},
+            "rmse_ratio": {
+                ref: {"min": min(v), "max": max(v), "median": float(np.median(v))} for ref, v in ratios.items()
+            },
             "nominal": rs[0].as_dict() if rs else None,
         }
 
     def as_dict(self) -> dict[str, object]:
-        return {"draws": self.draws, "seed": self.seed, "law": LAW,
-                "excitation": {"signal": CHIRP.signal, "amplitude_deg": CHIRP.amplitude_deg,
-                               "f_start_hz": CHIRP.f_start_hz, "f_end_hz": CHIRP.f_end_hz,
-                               "duration_s": CHIRP.duration_s, "start_s": CHIRP_START_S},
-                "summary": self.summary(), "results": [r.as_dict() for r in self.results]}
+        return {
+            "draws": self.draws,
+            "seed": self.seed,
+            "law": LAW,
+            "excitation": {
+                "signal": CHIRP.signal,
+                "amplitude_deg": CHIRP.amplitude_deg,
+                "f_start_hz": CHIRP.f_start_hz,
+                "f_end_hz": CHIRP.f_end_hz,
+                "duration_s": CHIRP.duration_s,
+                "start_s": CHIRP_START_S,
+            },
+            "summary": self.summary(),
+            "results": [r.as_dict() for r in self.results],
+        }
 
     def text(self) -> str:
         s = self.summary()
-        lines = [f"{s['plants']} true plants (the nominal realistic plant and {self.draws} drawn with seed "
-                 f"{self.seed}: K, Q, P x U{list(SCALE_RANGE)}, T_delta U{list(LAG_RANGE_S)} s, delay "
-                 f"{DELAY_RANGE[0]}..{DELAY_RANGE[1]} samples, the realistic noise); identification: {LAW} for the "
-                 f"nominal plant tracking ({IDENTIFY_REFERENCE}) with a {CHIRP.duration_s:g} s log chirp of "
-                 f"{CHIRP.amplitude_deg:g} deg, {CHIRP.f_start_hz:g}..{CHIRP.f_end_hz:g} Hz",
-                 f"{'plant':>5s} {'K err':>8s} {'Q err':>8s} {'P err':>8s} {'T err':>8s} {'delay':>9s} "
-                 + " ".join(f"{'RMSE ' + r + ' est/true':>24s}" for r in TRACKING_REFERENCES) + "  passed"]
+        lines = [
+            f"{s['plants']} true plants (the nominal realistic plant and {self.draws} drawn with seed "
+            f"{self.seed}: K, Q, P x U{list(SCALE_RANGE)}, T_delta U{list(LAG_RANGE_S)} s, delay "
+            f"{DELAY_RANGE[0]}..{DELAY_RANGE[1]} samples, the realistic noise); identification: {LAW} for the "
+            f"nominal plant tracking ({IDENTIFY_REFERENCE}) with a {CHIRP.duration_s:g} s log chirp of "
+            f"{CHIRP.amplitude_deg:g} deg, {CHIRP.f_start_hz:g}..{CHIRP.f_end_hz:g} Hz",
+            f"{'plant':>5s} {'K err':>8s} {'Q err':>8s} {'P err':>8s} {'T err':>8s} {'delay':>9s} "
+            + " ".join(f"{'RMSE ' + r + ' est/true':>24s}" for r in TRACKING_REFERENCES)
+            + "  passed",
+        ]
         for i, r in enumerate(self.results):
             e = r.errors
             lines.append(
                 f"{'nom' if i == 0 else i:>5} {100 * e['k']:7.3f}% {100 * e['q']:7.3f}% {100 * e['p']:7.3f}% "
                 f"{100 * e['rudder_lag_s']:7.3f}% {r.estimate.delay_samples:>4d} ({r.plant.delay_samples}) "
-                + " ".join(f"{r.rmse_estimate[ref]:9.4f}/{r.rmse_true[ref]:7.4f} {r.rmse_ratio(ref):5.3f}"
-                           for ref in TRACKING_REFERENCES)
-                + "  " + ("yes" if all(r.passed().values()) else
-                          "NO: " + ", ".join(k for k, v in r.passed().items() if not v)))
+                + " ".join(
+                    f"{r.rmse_estimate[ref]:9.4f}/{r.rmse_true[ref]:7.4f} {r.rmse_ratio(ref):5.3f}"
+                    for ref in TRACKING_REFERENCES
+                )
+                + "  "
+                + ("yes" if all(r.passed().values()) else "NO: " + ", ".join(k for k, v in r.passed().items() if not v))
+            )
         w, ratio = s["worst_relative_error"], s["rmse_ratio"]
         lines.append(
             f"worst |error|: K {100 * w['k']:.3f} % (<= 3), Q {100 * w['q']:.3f} % (<= 15), P {100 * w['p']:.3f} % "  # type: ignore[index]
             f"(<= 15), T_delta {100 * w['rudder_lag_s']:.3f} % (<= 5); delay exact {s['delay_exact']} of "  # type: ignore[index]
-            f"{s['plants']}; RMSE estimate/true " + ", ".join(
-                f"({ref}) {ratio[ref]['min']:.4f}..{ratio[ref]['max']:.4f}" for ref in TRACKING_REFERENCES)  # type: ignore[index]
-            + f" (within 1 ± {RMSE_TOLERANCE:g}); every criterion met by {s['passed_all']} of {s['plants']} plants")
+            f"{s['plants']}; RMSE estimate/true "
+            + ", ".join(f"({ref}) {ratio[ref]['min']:.4f}..{ratio[ref]['max']:.4f}" for ref in TRACKING_REFERENCES)  # type: ignore[index]
+            + f" (within 1 ± {RMSE_TOLERANCE:g}); every criterion met by {s['passed_all']} of {s['plants']} plants"
+        )
         return "\n".join(lines)
 
 
@@ -225,9 +274,11 @@ def monte_carlo(draws: int, seed: int, progress: Callable[[float], None] | None 
     plants = draw_plants(draws, seed)
     campaign = Campaign(draws, seed)
     for i, plant in enumerate(plants):
+
         def part(f: float, i: int = i) -> None:
             if progress is not None:
                 progress((i + f) / len(plants))
+
         campaign.results.append(evaluate(plant, part))
     if progress is not None:
         progress(1.0)

@@ -60,9 +60,7 @@ def control_tv(tau: npt.ArrayLike) -> npt.NDArray[np.float64]:
     return np.sum(np.abs(np.diff(np.asarray(tau, dtype=float), axis=-2)), axis=(-2, -1))
 
 
-def compute(
-    error_deg: npt.ArrayLike, rudder_deg: npt.ArrayLike, saturated: npt.ArrayLike, dt_s: float
-) -> Metrics:
+def compute(error_deg: npt.ArrayLike, rudder_deg: npt.ArrayLike, saturated: npt.ArrayLike, dt_s: float) -> Metrics:
     """All metrics of one run: error (N,), rudder commands (N, 4), saturated flags (N, 4) or (N,)."""
     e = np.asarray(error_deg, dtype=float)
     sat = np.asarray(saturated, dtype=bool)

@@ -89,10 +89,15 @@ def controller_settings(run: HilRun) -> config.ControllerSettings:
     """
     servo = PLANTS[run.plant]
     return config.build(
-        run.config, law=run.law, rate_hz=run.rate_hz, timing="feedback" if run.lockstep else "timer",
+        run.config,
+        law=run.law,
+        rate_hz=run.rate_hz,
+        timing="feedback" if run.lockstep else "timer",
         feedback_timeout_ms=None if run.lockstep else realtime_feedback_timeout_ms(run.rate_hz),
         rudder_limit_deg=min(servo.rudder_limit_deg, dbc.signal_range("RUDDER_CMD", "RUDDER_1")[1]),
-        rudder_rate_limit_deg_s=servo.rudder_rate_limit_deg_s, actuators=run.actuators, attitude=run.attitude,
+        rudder_rate_limit_deg_s=servo.rudder_rate_limit_deg_s,
+        actuators=run.actuators,
+        attitude=run.attitude,
         plan_references=run.reference if run.reference_source == "generated" else None,
     )
 
@@ -100,19 +105,59 @@ def controller_settings(run: HilRun) -> config.ControllerSettings:
 def controller_argv(run: HilRun) -> list[str]:
     """``duav controller`` for this run."""
     s = controller_settings(run)
-    return [sys.executable, "-m", "duav", "controller", "--interface", run.interface, "--channel", run.channel,
-            "--law", run.law, "--rate-hz", str(run.rate_hz), "--timing", s.timing, "--feedback-timeout-ms",
-            str(s.feedback_timeout_ms), "--rudder-limit-deg", str(s.rudder_limit_deg), "--rudder-rate-limit-deg-s",
-            "inf" if math.isinf(s.rudder_rate_limit_deg_s) else str(s.rudder_rate_limit_deg_s),
-            "--plan-references", s.plan_references, "--actuators", s.actuators, "--attitude", s.attitude,
-            *(["--config", str(run.config)] if run.config is not None else [])]
+    return [
+        sys.executable,
+        "-m",
+        "duav",
+        "controller",
+        "--interface",
+        run.interface,
+        "--channel",
+        run.channel,
+        "--law",
+        run.law,
+        "--rate-hz",
+        str(run.rate_hz),
+        "--timing",
+        s.timing,
+        "--feedback-timeout-ms",
+        str(s.feedback_timeout_ms),
+        "--rudder-limit-deg",
+        str(s.rudder_limit_deg),
+        "--rudder-rate-limit-deg-s",
+        "inf" if math.isinf(s.rudder_rate_limit_deg_s) else str(s.rudder_rate_limit_deg_s),
+        "--plan-references",
+        s.plan_references,
+        "--actuators",
+        s.actuators,
+        "--attitude",
+        s.attitude,
+        *(["--config", str(run.config)] if run.config is not None else []),
+    ]
 
 
 def plant_argv(run: HilRun) -> list[str]:
     """``duav plant`` for this run."""
-    argv = [sys.executable, "-m", "duav", "plant", "--interface", run.interface, "--channel", run.channel,
-            "--reference", run.reference, "--reference-source", run.reference_source, "--law", run.law, "--plant",
-            run.plant, "--rate-hz", str(run.rate_hz)]
+    argv = [
+        sys.executable,
+        "-m",
+        "duav",
+        "plant",
+        "--interface",
+        run.interface,
+        "--channel",
+        run.channel,
+        "--reference",
+        run.reference,
+        "--reference-source",
+        run.reference_source,
+        "--law",
+        run.law,
+        "--plant",
+        run.plant,
+        "--rate-hz",
+        str(run.rate_hz),
+    ]
     if run.lockstep:
         argv.append("--lockstep")
     if run.duration_s is not None:
@@ -122,8 +167,15 @@ def plant_argv(run: HilRun) -> list[str]:
     if run.sysid is not None:
         argv += ["--sysid", run.sysid]
     s = controller_settings(run)
-    argv += ["--actuators", s.actuators, "--attitude", s.attitude, "--rudder-limit-deg", str(s.rudder_limit_deg),
-             *(["--config", str(run.config)] if run.config is not None else [])]
+    argv += [
+        "--actuators",
+        s.actuators,
+        "--attitude",
+        s.attitude,
+        "--rudder-limit-deg",
+        str(s.rudder_limit_deg),
+        *(["--config", str(run.config)] if run.config is not None else []),
+    ]
     return argv
 
 
@@ -209,14 +261,22 @@ def run_virtual(run: HilRun, log_path: Path) -> None:
     ctrl_thread = threading.Thread(target=ctrl.run, args=(ctrl.settings.timing,), name="controller", daemon=True)
     ctrl_thread.start()
     sysid, sysid_start_s = sysid_request(run.sysid) if run.sysid is not None else (None, 0.0)
-    core = PlantCore(PLANTS[run.plant], run.reference, law_by_name(run.law), dt_s=1.0 / run.rate_hz,
-                     lockstep=run.lockstep, duration_s=run.duration_s, faults=faults_mod.parse(run.faults),
-                     setpoint_every=1 if run.lockstep else 2, sysid=sysid, sysid_start_s=sysid_start_s,
-                     reference_source=run.reference_source)
+    core = PlantCore(
+        PLANTS[run.plant],
+        run.reference,
+        law_by_name(run.law),
+        dt_s=1.0 / run.rate_hz,
+        lockstep=run.lockstep,
+        duration_s=run.duration_s,
+        faults=faults_mod.parse(run.faults),
+        setpoint_every=1 if run.lockstep else 2,
+        sysid=sysid,
+        sysid_start_s=sysid_start_s,
+        reference_source=run.reference_source,
+    )
     from firmware_py.endpoint import dronecan_link
 
-    plant = PlantNode(can.Bus(interface="virtual", channel=channel), core,
-                      link=dronecan_link("plant", ctrl.settings))
+    plant = PlantNode(can.Bus(interface="virtual", channel=channel), core, link=dronecan_link("plant", ctrl.settings))
     try:
         if not run.lockstep:
             time.sleep(0.05)  # the controller thread is up at once; let it send its first status
@@ -258,8 +318,9 @@ def run_hil(run: HilRun) -> HilResult:
             result.log = run.log
             shutil.rmtree(recording.parent)  # written where asked: the temporary copy would only pile up
         except Exception as exc:  # any writer failure: the report stands, the error is named
-            result.log_error = f"cannot write {run.log}: {type(exc).__name__}: {exc} (the run's candump log is " \
-                               f"{recording})"
+            result.log_error = (
+                f"cannot write {run.log}: {type(exc).__name__}: {exc} (the run's candump log is {recording})"
+            )
     return result
 
 

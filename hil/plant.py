@@ -73,8 +73,12 @@ class PlantParams:
         for name in ("rudder_limit_deg", "rudder_rate_limit_deg_s", "servo_watchdog_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("yaw_noise_std_deg", "yaw_rate_noise_std_deg_s", "yaw_resolution_deg",
-                     "yaw_rate_resolution_deg_s"):
+        for name in (
+            "yaw_noise_std_deg",
+            "yaw_rate_noise_std_deg_s",
+            "yaw_resolution_deg",
+            "yaw_rate_resolution_deg_s",
+        ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.transport_delay_samples < 0:
@@ -83,19 +87,24 @@ class PlantParams:
 
 def wire_feedback(params: PlantParams) -> PlantParams:
     """The plant with its IMU output on the ``YAW_FEEDBACK`` grid of the DBC (idempotent)."""
-    return replace(params, yaw_resolution_deg=dbc.scale("YAW_FEEDBACK", "YAW"),
-                   yaw_rate_resolution_deg_s=dbc.scale("YAW_FEEDBACK", "YAW_RATE"))
+    return replace(
+        params,
+        yaw_resolution_deg=dbc.scale("YAW_FEEDBACK", "YAW"),
+        yaw_rate_resolution_deg_s=dbc.scale("YAW_FEEDBACK", "YAW_RATE"),
+    )
 
 
 PLANTS: dict[str, PlantParams] = {
     "paper": PlantParams(),
-    "realistic": wire_feedback(PlantParams(
-        rudder_limit_deg=35.0,
-        rudder_rate_limit_deg_s=400.0,
-        yaw_noise_std_deg=0.01,
-        yaw_rate_noise_std_deg_s=0.05,
-        transport_delay_samples=1,
-    )),
+    "realistic": wire_feedback(
+        PlantParams(
+            rudder_limit_deg=35.0,
+            rudder_rate_limit_deg_s=400.0,
+            yaw_noise_std_deg=0.01,
+            yaw_rate_noise_std_deg_s=0.05,
+            transport_delay_samples=1,
+        )
+    ),
 }
 PLANT_NAMES = tuple(PLANTS)
 
@@ -146,8 +155,9 @@ class YawPlant:
     vehicle whose four rudders are commanded alike also runs on Python floats: ``FloatVehicle``.
     """
 
-    def __init__(self, params: PlantParams, dt_s: float = 0.001, batch_shape: tuple[int, ...] = (),
-                 faults: Faults = Faults()) -> None:
+    def __init__(
+        self, params: PlantParams, dt_s: float = 0.001, batch_shape: tuple[int, ...] = (), faults: Faults = Faults()
+    ) -> None:
         if not dt_s > 0:
             raise ValueError(f"dt_s must be > 0 s, got {dt_s}")
         self.params = params
@@ -162,9 +172,10 @@ class YawPlant:
         else:  # one true plant per run of the batch (Monte Carlo): matrices of shape (B, 3, 3) and (B, 1, 3)
             if scales[0].shape != batch_shape:
                 raise ValueError(f"per-run model scales need the batch shape {batch_shape}, got {scales[0].shape}")
-            per_run = [channel_matrices(params, dt_s, replace(faults, k_scale=float(k), q_scale=float(q),
-                                                                p_scale=float(p)))
-                       for k, q, p in zip(*(s.ravel() for s in scales), strict=True)]
+            per_run = [
+                channel_matrices(params, dt_s, replace(faults, k_scale=float(k), q_scale=float(q), p_scale=float(p)))
+                for k, q, p in zip(*(s.ravel() for s in scales), strict=True)
+            ]
             self._C = per_run[0][2]
             self._AdT = np.stack([m[3].T for m in per_run]).reshape(*batch_shape, 3, 3)
             self._Bd = np.stack([m[4][:, 0] for m in per_run]).reshape(*batch_shape, 1, 3)
@@ -255,14 +266,20 @@ class FloatVehicle:
     breaks the symmetry: that vehicle runs on ``YawPlant``.
     """
 
-    def __init__(self, params: PlantParams, dt_s: float = 0.001, faults: Faults = Faults(),
-                 noise: tuple[list[float] | None, list[float] | None] = (None, None)) -> None:
+    def __init__(
+        self,
+        params: PlantParams,
+        dt_s: float = 0.001,
+        faults: Faults = Faults(),
+        noise: tuple[list[float] | None, list[float] | None] = (None, None),
+    ) -> None:
         if not dt_s > 0:
             raise ValueError(f"dt_s must be > 0 s, got {dt_s}")
         if faults.stuck_rudder is not None:
             raise ValueError("a stuck rudder makes the four channels differ: use YawPlant")
-        for std, drawn, name in zip((params.yaw_noise_std_deg, params.yaw_rate_noise_std_deg_s), noise,
-                                    ("yaw", "yaw-rate"), strict=True):
+        for std, drawn, name in zip(
+            (params.yaw_noise_std_deg, params.yaw_rate_noise_std_deg_s), noise, ("yaw", "yaw-rate"), strict=True
+        ):
             if (std > 0) != (drawn is not None):
                 raise ValueError(f"the {name} noise must be given exactly when its std is > 0 (imu_noise)")
         self.params, self.faults, self.dt_s = params, faults, dt_s
@@ -275,8 +292,12 @@ class FloatVehicle:
         rate = params.rudder_rate_limit_deg_s
         self._slew = rate * dt_s if math.isfinite(rate) else None
         # the IMU is ideal: no noise, no quantisation, no delay (what the measurement skips)
-        self._ideal = (noise == (None, None) and params.yaw_resolution_deg == 0
-                       and params.yaw_rate_resolution_deg_s == 0 and self.delay_samples == 0)
+        self._ideal = (
+            noise == (None, None)
+            and params.yaw_resolution_deg == 0
+            and params.yaw_rate_resolution_deg_s == 0
+            and self.delay_samples == 0
+        )
         self.reset()
 
     def reset(self) -> None:
@@ -303,9 +324,11 @@ class FloatVehicle:
         self.applied_deg = u
         x0, x1, x2 = self.x
         a00, a01, a02, a10, a11, a12, a20, a21, a22, b0, b1, b2 = self._zoh
-        self.x = x0, x1, x2 = (a00 * x0 + a01 * x1 + a02 * x2 + b0 * u,  # x_k+1 = Ad x_k + Bd u_k (ZOH)
-                               a10 * x0 + a11 * x1 + a12 * x2 + b1 * u,
-                               a20 * x0 + a21 * x1 + a22 * x2 + b2 * u)
+        self.x = x0, x1, x2 = (
+            a00 * x0 + a01 * x1 + a02 * x2 + b0 * u,  # x_k+1 = Ad x_k + Bd u_k (ZOH)
+            a10 * x0 + a11 * x1 + a12 * x2 + b1 * u,
+            a20 * x0 + a21 * x1 + a22 * x2 + b2 * u,
+        )
         self.yaw_deg = x0 + x0 + x0 + x0
         self.steps += 1
         self.measurement = m = self._measure()

@@ -62,18 +62,25 @@ def sysid_request(text: str) -> tuple[Excitation, float]:
     spec = parse_spec(text)
     if spec["signal"] == "none":
         raise ValueError(f"sysid {text!r}: the flight computer requests an excitation: choose chirp, multisine or prbs")
-    for name, signal in (("amplitude_deg", "SYSID_AMPLITUDE"), ("f_start_hz", "SYSID_F_START"),
-                         ("f_end_hz", "SYSID_F_END"), ("duration_s", "SYSID_DURATION")):
+    for name, signal in (
+        ("amplitude_deg", "SYSID_AMPLITUDE"),
+        ("f_start_hz", "SYSID_F_START"),
+        ("f_end_hz", "SYSID_F_END"),
+        ("duration_s", "SYSID_DURATION"),
+    ):
         lo, hi = dbc.signal_range("SYSID_CMD", signal)
         quantum = dbc.scale("SYSID_CMD", signal)
         if not (max(lo, quantum) <= spec[name] <= hi):
-            raise ValueError(f"sysid {text!r}: {name} = {spec[name]:g} is outside [{max(lo, quantum):g}, {hi:g}] "
-                             f"(the range of {signal})")
+            raise ValueError(
+                f"sysid {text!r}: {name} = {spec[name]:g} is outside [{max(lo, quantum):g}, {hi:g}] "
+                f"(the range of {signal})"
+            )
     if not 0 <= spec["start_s"] <= MAX_SYSID_START_S:
         raise ValueError(f"sysid {text!r}: start_s = {spec['start_s']:g} is outside [0, {MAX_SYSID_START_S:g}] s")
     try:
-        excitation = Excitation(spec["signal"], spec["amplitude_deg"], spec["f_start_hz"], spec["f_end_hz"],
-                                spec["duration_s"])
+        excitation = Excitation(
+            spec["signal"], spec["amplitude_deg"], spec["f_start_hz"], spec["f_end_hz"], spec["duration_s"]
+        )
     except ValueError as exc:  # f_start above f_end
         raise ValueError(f"sysid {text!r}: {exc}") from None
     return excitation, spec["start_s"]
@@ -97,13 +104,25 @@ class PlantSummary:
 class PlantCore:
     """The vehicle, IMU, servos and flight computer of one run."""
 
-    def __init__(self, params: PlantParams, reference: str, law: Law, *, dt_s: float = 0.001, lockstep: bool = False,
-                 duration_s: float | None = None, faults: Faults = Faults(), setpoint_every: int = 1,
-                 sysid: Excitation | None = None, sysid_start_s: float = 1.0,
-                 reference_source: str = "setpoint") -> None:
+    def __init__(
+        self,
+        params: PlantParams,
+        reference: str,
+        law: Law,
+        *,
+        dt_s: float = 0.001,
+        lockstep: bool = False,
+        duration_s: float | None = None,
+        faults: Faults = Faults(),
+        setpoint_every: int = 1,
+        sysid: Excitation | None = None,
+        sysid_start_s: float = 1.0,
+        reference_source: str = "setpoint",
+    ) -> None:
         if reference_source not in REFERENCE_SOURCES:
-            raise ValueError(f"reference_source must be one of {', '.join(REFERENCE_SOURCES)}, "
-                             f"got {reference_source!r}")
+            raise ValueError(
+                f"reference_source must be one of {', '.join(REFERENCE_SOURCES)}, got {reference_source!r}"
+            )
         self.dt_s = dt_s
         self.spec = get_reference(reference)
         self.requested = Reference.SETPOINT if reference_source == "setpoint" else Reference[self.spec.name.upper()]
@@ -122,9 +141,18 @@ class PlantCore:
         self.status_every = max(1, round(dbc.cycle_time_s("PLANT_STATUS") / dt_s))
         self.controller_state: CtrlState | None = None
         self.summary = PlantSummary()
-        self.sysid_cmd = None if sysid is None else SysidCmd(
-            SYSID_REQUEST_ID, SysidSignal[sysid.signal.upper()], sysid.amplitude_deg, sysid.f_start_hz, sysid.f_end_hz,
-            sysid.duration_s)
+        self.sysid_cmd = (
+            None
+            if sysid is None
+            else SysidCmd(
+                SYSID_REQUEST_ID,
+                SysidSignal[sysid.signal.upper()],
+                sysid.amplitude_deg,
+                sysid.f_start_hz,
+                sysid.f_end_hz,
+                sysid.duration_s,
+            )
+        )
         self.sysid_every = max(1, round(dbc.cycle_time_s("SYSID_CMD") / dt_s))
         self.sysid_from = round(sysid_start_s / dt_s)  # the sample of the first request
         self.sysid_until = self.sysid_from + (0 if sysid is None else round(sysid.duration_s / dt_s))
@@ -170,8 +198,11 @@ class PlantCore:
 
     def setpoint(self, t_s: float) -> YawSetpoint:
         yaw, rate, acc = (float(x) for x in evaluate(self.spec, t_s))
-        return YawSetpoint(_saturate("YAW_SETPOINT", "YAW_REF", yaw), _saturate("YAW_SETPOINT", "YAW_RATE_REF", rate),
-                           _saturate("YAW_SETPOINT", "YAW_ACC_REF", acc))
+        return YawSetpoint(
+            _saturate("YAW_SETPOINT", "YAW_REF", yaw),
+            _saturate("YAW_SETPOINT", "YAW_RATE_REF", rate),
+            _saturate("YAW_SETPOINT", "YAW_ACC_REF", acc),
+        )
 
     def periodic(self, k: int) -> list[Message]:
         """The cyclic frames due at sample k: CTRL_CMD TRACK and PLANT_STATUS at their DBC cycle times."""
@@ -181,8 +212,11 @@ class PlantCore:
             out.append(self.ctrl_cmd(ModeReq.TRACK))
         if k % self.status_every == 0:
             out.append(PlantStatus(round(t, 3), self.faults.active(t), self.lockstep, k % PLANT_STEP_MODULO))
-        if self.sysid_cmd is not None and self.sysid_from <= k < self.sysid_until and (
-                (k - self.sysid_from) % self.sysid_every == 0):  # the request stands for the excitation's duration
+        if (
+            self.sysid_cmd is not None
+            and self.sysid_from <= k < self.sysid_until
+            and ((k - self.sysid_from) % self.sysid_every == 0)
+        ):  # the request stands for the excitation's duration
             out.append(self.sysid_cmd)
         return out
 

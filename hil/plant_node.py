@@ -35,9 +35,17 @@ ARM_CTRL_CMD_EVERY = 100  # pre-roll: repeat CTRL_CMD ARM every this many idle f
 class PlantNode:
     """Wires a bus endpoint and a ``PlantCore``; ``clock``/``sleep`` are injectable for tests."""
 
-    def __init__(self, bus: can.BusABC, core: PlantCore, *, answer_timeout_s: float = 2.0,
-                 arm_timeout_s: float = 60.0, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep, link: DroneCanLink | None = None) -> None:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        core: PlantCore,
+        *,
+        answer_timeout_s: float = 2.0,
+        arm_timeout_s: float = 60.0,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+        link: DroneCanLink | None = None,
+    ) -> None:
         self.endpoint = BusEndpoint(bus, log, link=link)  # link: the DroneCAN profile's AHRS and servos
         self.bus = bus
         self.core = core
@@ -135,9 +143,15 @@ class PlantNode:
 
     def run(self) -> PlantSummary:
         core = self.core
-        log.info("plant on %s: reference %s, %s, %.0f Hz, %d steps, faults %s", self.bus.channel_info,
-                 core.spec.name, "lockstep" if core.lockstep else "real time", 1 / core.dt_s, core.n_steps,
-                 ", ".join(core.faults.flags_given) or "none")
+        log.info(
+            "plant on %s: reference %s, %s, %.0f Hz, %d steps, faults %s",
+            self.bus.channel_info,
+            core.spec.name,
+            "lockstep" if core.lockstep else "real time",
+            1 / core.dt_s,
+            core.n_steps,
+            ", ".join(core.faults.flags_given) or "none",
+        )
         try:
             (self.run_lockstep if core.lockstep else self.run_realtime)()
         finally:
@@ -149,4 +163,5 @@ class PlantNode:
     def install_signal_handlers(self) -> None:
         def stop(sig: object) -> None:
             self.stopping = True
+
         install_stop_handlers(stop)

@@ -57,9 +57,11 @@ def bus_figure(report: BusReport, out_dir: Path, name: str = "hil_tracking.png",
     ax2.set_xlabel("time [s]")
     ax2.legend(ncol=4, fontsize=8)
     ax2.grid(True)
-    ax1.set_title(f"HIL run from the bus{' (' + law + ')' if law else ''}: "
-                  f"RMSE {report.rmse_measured or float('nan'):.4f} deg, "
-                  f"control TV {report.control_tv or float('nan'):.0f} deg, {report.samples} samples")
+    ax1.set_title(
+        f"HIL run from the bus{' (' + law + ')' if law else ''}: "
+        f"RMSE {report.rmse_measured or float('nan'):.4f} deg, "
+        f"control TV {report.control_tv or float('nan'):.0f} deg, {report.samples} samples"
+    )
     return _save(fig, out_dir / name)
 
 
@@ -114,8 +116,10 @@ def robustness_histograms(results: Sequence[Robustness], out_dir: Path) -> list[
         ax.axvline(r.reference_rms_deg, color="k", ls="--", label=f"reference RMS {r.reference_rms_deg:.2f} deg")
         ax.set_xlabel("RMSE of the true yaw [deg]")
         ax.set_ylabel("draws")
-        ax.set_title(f"{r.law}, {r.plant} plant, reference ({r.reference}): {r.draws} draws, K, Q, P x "
-                     f"U[{1 - r.spread:g}, {1 + r.spread:g}], {int(r.diverged.sum())} diverged")
+        ax.set_title(
+            f"{r.law}, {r.plant} plant, reference ({r.reference}): {r.draws} draws, K, Q, P x "
+            f"U[{1 - r.spread:g}, {1 + r.spread:g}], {int(r.diverged.sum())} diverged"
+        )
         ax.grid(True)
         ax.legend()
         written.append(_save(fig, out_dir / f"robustness_{r.law}.png"))
@@ -135,8 +139,11 @@ def rudder_comparison(runs: Sequence[tuple[str, BusReport]], out_dir: Path) -> P
         if r.size:
             ax.plot(t, r[:, 0], lw=0.6)
         ax.set_ylabel("RUDDER_1 [deg]")
-        ax.set_title(f"{law}: control TV {report.control_tv or float('nan'):.0f} deg, RMSE "
-                     f"{report.rmse_measured or float('nan'):.3f} deg", fontsize=9)
+        ax.set_title(
+            f"{law}: control TV {report.control_tv or float('nan'):.0f} deg, RMSE "
+            f"{report.rmse_measured or float('nan'):.3f} deg",
+            fontsize=9,
+        )
         ax.grid(True)
     axes[-1, 0].set_xlabel("time [s]")
     return _save(fig, out_dir / "hil_rudders.png")
@@ -180,8 +187,10 @@ def identify_figures(est: Estimate, out_dir: Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     t, held = np.asarray(s["t_s"]), np.asarray(s["held_out"])
     fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    for ax, measured, predicted, label in ((axes[0], "yaw_rate_deg_s", "yaw_rate_hat_deg_s", "yaw rate [deg/s]"),
-                                           (axes[1], "yaw_deg", "yaw_hat_deg", "yaw [deg]")):
+    for ax, measured, predicted, label in (
+        (axes[0], "yaw_rate_deg_s", "yaw_rate_hat_deg_s", "yaw rate [deg/s]"),
+        (axes[1], "yaw_deg", "yaw_hat_deg", "yaw [deg]"),
+    ):
         ax.plot(t, s[measured], lw=0.4, label="measured (YAW_FEEDBACK)")
         ax.plot(t, s[predicted], lw=0.8, label="predicted by the model (output error)")
         ax.fill_between(t, 0, 1, where=held, transform=ax.get_xaxis_transform(), color="0.85", label="held out")
@@ -193,14 +202,20 @@ def identify_figures(est: Estimate, out_dir: Path) -> list[Path]:
     axes[2].set_xlabel("time [s]")
     axes[2].grid(True)
     v = est.validation
-    axes[0].set_title(f"duav identify: K {est.k:.4g}, Q {est.q:.4g}, P {est.p:.4g}, T_delta {est.rudder_lag_s:.4g} s, "
-                      f"delay {est.delay_samples}; held-out yaw rate VAF {v['vaf_yaw_rate_pct']:.3f} %", fontsize=9)
+    axes[0].set_title(
+        f"duav identify: K {est.k:.4g}, Q {est.q:.4g}, P {est.p:.4g}, T_delta {est.rudder_lag_s:.4g} s, "
+        f"delay {est.delay_samples}; held-out yaw rate VAF {v['vaf_yaw_rate_pct']:.3f} %",
+        fontsize=9,
+    )
     written = [_save(fig, out_dir / "identify_output.png")]
 
     u = np.asarray(s["u_deg"], dtype=float)
     rate = np.asarray(s["yaw_rate_deg_s"], dtype=float)
-    rate = np.where(np.isfinite(rate), rate, np.interp(np.arange(len(rate)), np.flatnonzero(np.isfinite(rate)),
-                                                       rate[np.isfinite(rate)]))
+    rate = np.where(
+        np.isfinite(rate),
+        rate,
+        np.interp(np.arange(len(rate)), np.flatnonzero(np.isfinite(rate)), rate[np.isfinite(rate)]),
+    )
     fs = 1.0 / est.dt_s
     nperseg = min(len(u), 1 << int(np.log2(max(16, len(u) // 2))))
     f, puu = welch(u, fs, nperseg=nperseg)
@@ -216,11 +231,14 @@ def identify_figures(est: Estimate, out_dir: Path) -> list[Path]:
     model = frequency_response(est.k, est.q, est.p, est.rudder_lag_s, est.delay_samples, est.dt_s, f)
     phase = np.degrees(np.angle(measured * np.conj(model)))  # the measured phase against the model's
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    for ax, y, ym in ((ax1, np.abs(measured), np.abs(model)),
-                      (ax2, np.degrees(np.unwrap(np.angle(model))) + phase, np.degrees(np.unwrap(np.angle(model))))):
+    for ax, y, ym in (
+        (ax1, np.abs(measured), np.abs(model)),
+        (ax2, np.degrees(np.unwrap(np.angle(model))) + phase, np.degrees(np.unwrap(np.angle(model)))),
+    ):
         ax.plot(f[coherent], y[coherent], "o", ms=3, label="measured from the log, in the excitation's band")
-        ax.plot(f[~coherent], y[~coherent], ".", ms=3, color="0.7",
-                label="measured, outside the band or coherence < 0.5")
+        ax.plot(
+            f[~coherent], y[~coherent], ".", ms=3, color="0.7", label="measured, outside the band or coherence < 0.5"
+        )
         ax.plot(f, ym, label="identified model")
         ax.set_xscale("log")
         ax.grid(True, which="both")
@@ -229,8 +247,11 @@ def identify_figures(est: Estimate, out_dir: Path) -> list[Path]:
     ax1.legend(fontsize=8)
     ax2.set_ylabel("phase [deg]")
     ax2.set_xlabel("frequency [Hz]")
-    ax1.set_title("from the sum of the rudder commands to the yaw rate (Welch: cross over input spectrum; in closed "
-                  "loop it is biased\noutside the excitation's band, where the command is mostly the controller's "
-                  "answer to the IMU noise: grey)", fontsize=8)
+    ax1.set_title(
+        "from the sum of the rudder commands to the yaw rate (Welch: cross over input spectrum; in closed "
+        "loop it is biased\noutside the excitation's band, where the command is mostly the controller's "
+        "answer to the IMU noise: grey)",
+        fontsize=8,
+    )
     written.append(_save(fig, out_dir / "identify_frequency.png"))
     return written

@@ -26,4 +26,5 @@ class Progress:
                 self._logged = quarter
                 stream.write(f"{self.what}: {25 * quarter} % ({label})\n")
             stream.flush()
+
         return show

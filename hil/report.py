@@ -56,8 +56,17 @@ def sweep(
     records: list[RunRecord] = []
     bar = Progress(progress, "simulating", len(laws))
     for i, law in enumerate(laws):
-        records += simulate(law, references, params, settings, dt_s=dt_s, duration_s=duration_s, wire=wire,
-                            progress=bar.part(i, law), reference_source=reference_source)
+        records += simulate(
+            law,
+            references,
+            params,
+            settings,
+            dt_s=dt_s,
+            duration_s=duration_s,
+            wire=wire,
+            progress=bar.part(i, law),
+            reference_source=reference_source,
+        )
     wall = time.perf_counter() - t0
     return SweepResult(records, wall, sum(len(r.t_s) for r in records))
 
@@ -70,50 +79,73 @@ def result_rows(records: Sequence[RunRecord]) -> list[dict[str, object]]:
     rows = []
     for r in records:
         m, seen = r.metrics("true"), r.metrics("measured")
-        rows.append({
-            "reference": r.reference, "law": r.law,
-            "rmse": _num(m.rmse), "itae": _num(m.itae), "iae": _num(m.iae),
-            "max_abs_error": _num(m.max_abs_error), "control_tv": _num(m.control_tv),
-            "saturated_share": m.saturated_share, "horizon_s": m.horizon_s,
-            "rmse_measured": _num(seen.rmse), "itae_measured": _num(seen.itae), "iae_measured": _num(seen.iae),
-            "max_abs_error_measured": _num(seen.max_abs_error), "diverged": r.diverged,
-        })
+        rows.append(
+            {
+                "reference": r.reference,
+                "law": r.law,
+                "rmse": _num(m.rmse),
+                "itae": _num(m.itae),
+                "iae": _num(m.iae),
+                "max_abs_error": _num(m.max_abs_error),
+                "control_tv": _num(m.control_tv),
+                "saturated_share": m.saturated_share,
+                "horizon_s": m.horizon_s,
+                "rmse_measured": _num(seen.rmse),
+                "itae_measured": _num(seen.itae),
+                "iae_measured": _num(seen.iae),
+                "max_abs_error_measured": _num(seen.max_abs_error),
+                "diverged": r.diverged,
+            }
+        )
     return rows
 
 
 def as_json(result: SweepResult, settings: dict[str, object]) -> str:
     paper = {law: {ref: {"rmse": v[0], "itae": v[1]} for ref, v in refs.items()} for law, refs in PAPER.items()}
-    units = dict(UNITS, rmse="deg (true yaw)", rmse_measured="deg (the yaw the IMU reports: what crosses the bus)",
-                 itae_measured="deg*s^2 (the yaw the IMU reports)", iae_measured="deg*s (the yaw the IMU reports)",
-                 max_abs_error_measured="deg (the yaw the IMU reports)")
-    return json.dumps({
-        "results": result_rows(result.records),
-        "paper": paper,
-        "units": units,
-        "settings": settings,
-        "benchmark": {"wall_s": result.wall_s, "steps": result.steps, "steps_per_s": result.steps_per_s},
-    })
+    units = dict(
+        UNITS,
+        rmse="deg (true yaw)",
+        rmse_measured="deg (the yaw the IMU reports: what crosses the bus)",
+        itae_measured="deg*s^2 (the yaw the IMU reports)",
+        iae_measured="deg*s (the yaw the IMU reports)",
+        max_abs_error_measured="deg (the yaw the IMU reports)",
+    )
+    return json.dumps(
+        {
+            "results": result_rows(result.records),
+            "paper": paper,
+            "units": units,
+            "settings": settings,
+            "benchmark": {"wall_s": result.wall_s, "steps": result.steps, "steps_per_s": result.steps_per_s},
+        }
+    )
 
 
 def table(result: SweepResult) -> str:
-    head = (f"{'ref':3s} {'law':15s} {'RMSE':>9s} {'paper':>8s} {'ITAE':>10s} {'paper':>8s} {'IAE':>9s} "
-            f"{'max|e|':>8s} {'ctrl TV':>10s} {'sat':>5s} {'RMSE IMU':>9s}  diverged")
+    head = (
+        f"{'ref':3s} {'law':15s} {'RMSE':>9s} {'paper':>8s} {'ITAE':>10s} {'paper':>8s} {'IAE':>9s} "
+        f"{'max|e|':>8s} {'ctrl TV':>10s} {'sat':>5s} {'RMSE IMU':>9s}  diverged"
+    )
     lines = [head, "-" * len(head)]
     for row in result_rows(result.records):
         p = PAPER.get(str(row["law"]), {}).get(str(row["reference"]))
 
         def f(x: object, w: int, d: int) -> str:
             return f"{x:{w}.{d}f}" if isinstance(x, float) else f"{'-':>{w}s}"
+
         lines.append(
             f"{row['reference']!s:3s} {row['law']!s:15s} {f(row['rmse'], 9, 4)} {f(p and p[0], 8, 4)} "
             f"{f(row['itae'], 10, 2)} {f(p and p[1], 8, 4)} {f(row['iae'], 9, 3)} {f(row['max_abs_error'], 8, 3)} "
             f"{f(row['control_tv'], 10, 1)} {row['saturated_share']:5.2f} {f(row['rmse_measured'], 9, 4)}  "
             f"{'YES' if row['diverged'] else 'no'}"
         )
-    lines.append("units: RMSE, max|e| deg; ITAE deg*s^2; IAE deg*s; ctrl TV deg (4 rudders); sat = share of samples; "
-                 "RMSE, ITAE, IAE, max|e| on the true yaw, RMSE IMU on the yaw the IMU reports")
-    lines.append(f"{len(result.records)} runs, {result.steps} steps in {result.wall_s:.3f} s "
-                 f"({result.steps_per_s:,.0f} steps/s)")
+    lines.append(
+        "units: RMSE, max|e| deg; ITAE deg*s^2; IAE deg*s; ctrl TV deg (4 rudders); sat = share of samples; "
+        "RMSE, ITAE, IAE, max|e| on the true yaw, RMSE IMU on the yaw the IMU reports"
+    )
+    lines.append(
+        f"{len(result.records)} runs, {result.steps} steps in {result.wall_s:.3f} s ({result.steps_per_s:,.0f} steps/s)"
+    )
     return "\n".join(lines)
 
 
@@ -126,27 +158,42 @@ def bounds(records: Sequence[RunRecord], params: PlantParams) -> list[dict[str, 
     for r in records:
         m = r.metrics()
         b = solve(get_reference(r.reference), params, tv_budget_deg=m.control_tv, horizon_s=m.horizon_s)
-        out.append({"reference": r.reference, "law": r.law, "rmse": m.rmse, "control_tv": m.control_tv,
-                    "bound_rmse": b.metrics.rmse, "ratio": _num(ratio(m.rmse, b))})
+        out.append(
+            {
+                "reference": r.reference,
+                "law": r.law,
+                "rmse": m.rmse,
+                "control_tv": m.control_tv,
+                "bound_rmse": b.metrics.rmse,
+                "ratio": _num(ratio(m.rmse, b)),
+            }
+        )
     return out
 
 
 def bounds_table(rows: Sequence[dict[str, object]]) -> str:
-    lines = ["each run against the bound at its own control TV (duav bound; exact plant, no noise, no delay):",
-             f"{'ref':3s} {'law':15s} {'RMSE':>9s} {'bound':>9s} {'x bound':>8s}"]
+    lines = [
+        "each run against the bound at its own control TV (duav bound; exact plant, no noise, no delay):",
+        f"{'ref':3s} {'law':15s} {'RMSE':>9s} {'bound':>9s} {'x bound':>8s}",
+    ]
     for row in rows:
         ratio = row["ratio"]
-        lines.append(f"{row['reference']!s:3s} {row['law']!s:15s} {row['rmse']:9.4f} {row['bound_rmse']:9.4f} "
-                     f"{f'{ratio:7.2f}x' if isinstance(ratio, float) else '      -'}")
+        lines.append(
+            f"{row['reference']!s:3s} {row['law']!s:15s} {row['rmse']:9.4f} {row['bound_rmse']:9.4f} "
+            f"{f'{ratio:7.2f}x' if isinstance(ratio, float) else '      -'}"
+        )
     return "\n".join(lines)
 
 
 def references_table() -> str:
-    lines = ["| ref | kind | amplitude [deg] | period [s] | frequency [Hz] | ramp [s] | horizon [s] | note |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| ref | kind | amplitude [deg] | period [s] | frequency [Hz] | ramp [s] | horizon [s] | note |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for s in REFERENCES.values():
         ramp = f"{s.ramp_s:g}" if s.kind == "trapezium" else "-"
-        lines.append(f"| {s.name} | {s.kind} | {s.amplitude_deg:g} | {s.period_s:g} | {s.frequency_hz:g} | {ramp} | "
-                     f"{s.horizon_s:g} | {s.description} |")
+        lines.append(
+            f"| {s.name} | {s.kind} | {s.amplitude_deg:g} | {s.period_s:g} | {s.frequency_hz:g} | {ramp} | "
+            f"{s.horizon_s:g} | {s.description} |"
+        )
     return "\n".join(lines)
-

@@ -67,14 +67,21 @@ class RunRecord:
 
 def sim_settings(params: PlantParams, **overrides: object) -> ControllerSettings:
     """The controller settings a simulation uses: the plant's own servo limits, plus ``overrides``."""
-    return replace(ControllerSettings(), rudder_limit_deg=params.rudder_limit_deg,
-                   rudder_rate_limit_deg_s=params.rudder_rate_limit_deg_s, **overrides)  # type: ignore[arg-type]
+    return replace(
+        ControllerSettings(),
+        rudder_limit_deg=params.rudder_limit_deg,
+        rudder_rate_limit_deg_s=params.rudder_rate_limit_deg_s,
+        **overrides,
+    )  # type: ignore[arg-type]
 
 
 def wire_limits(limits: RudderLimits) -> RudderLimits:
     """Controller limits with the ``RUDDER_CMD`` range and resolution of the DBC."""
-    return replace(limits, rudder_limit_deg=min(limits.rudder_limit_deg, dbc.signal_range(*RUDDER_SIGNAL)[1]),
-                   rudder_resolution_deg=dbc.scale(*RUDDER_SIGNAL))
+    return replace(
+        limits,
+        rudder_limit_deg=min(limits.rudder_limit_deg, dbc.signal_range(*RUDDER_SIGNAL)[1]),
+        rudder_resolution_deg=dbc.scale(*RUDDER_SIGNAL),
+    )
 
 
 def wire_reference(ref: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
@@ -98,7 +105,8 @@ class Trajectories:
         """(B,): the runs whose true yaw left the finite numbers or passed ``DIVERGED_YAW_DEG``."""
         with np.errstate(invalid="ignore"):
             return ~np.all(np.isfinite(self.yaw_true_deg), axis=0) | (
-                np.max(np.abs(np.nan_to_num(self.yaw_true_deg, nan=math.inf)), axis=0) > DIVERGED_YAW_DEG)
+                np.max(np.abs(np.nan_to_num(self.yaw_true_deg, nan=math.inf)), axis=0) > DIVERGED_YAW_DEG
+            )
 
 
 # The representation is chosen by the batch: below this many vehicles Python floats, one vehicle per loop, beat
@@ -113,10 +121,18 @@ def on_floats(batch: int, faults: Faults = Faults()) -> bool:
     return batch < FLOAT_BATCH_MAX and faults.stuck_rudder is None
 
 
-def _loop(ctrl: ControlLaw, plant: YawPlant | FloatVehicle, limits: RudderLimits, ref: tuple, sent: object,
-          sat: object, dt_s: float, progress: Callable[[int], None] | None,
-          excitation: Sequence[object] | None = None,
-          t_ref: Sequence[float] | None = None) -> tuple[list, list, list, list, list]:
+def _loop(
+    ctrl: ControlLaw,
+    plant: YawPlant | FloatVehicle,
+    limits: RudderLimits,
+    ref: tuple,
+    sent: object,
+    sat: object,
+    dt_s: float,
+    progress: Callable[[int], None] | None,
+    excitation: Sequence[object] | None = None,
+    t_ref: Sequence[float] | None = None,
+) -> tuple[list, list, list, list, list]:
     """The closed loop, written once: on floats (one vehicle, ``FloatVehicle``) or on arrays (the batch's rows,
     ``YawPlant``). Per sample k: measurement y_k and reference r_k into the law with the command sent at k - 1, the
     excitation e_k added to its raw command (as the controller adds it); the limits give the command u_k sent at k,
@@ -157,8 +173,11 @@ class DroneCanWire:
 
         # lockstep: every step's command goes out; the full deflection of a UNITLESS command is the HIL
         # controller's limit (the plant's servo limit within the RUDDER_CMD range: hil.orchestrate)
-        feedback = replace(settings, timing="feedback", rudder_limit_deg=min(
-            settings.rudder_limit_deg, dbc.signal_range(*RUDDER_SIGNAL)[1]))
+        feedback = replace(
+            settings,
+            timing="feedback",
+            rudder_limit_deg=min(settings.rudder_limit_deg, dbc.signal_range(*RUDDER_SIGNAL)[1]),
+        )
         self.vehicle = vehicle
         self._controller, self._plant = link_for(CONTROLLER, feedback), link_for(PLANT, feedback)
         self._actuators, self._attitude = settings.actuators == "dronecan", settings.attitude == "dronecan"
@@ -241,9 +260,13 @@ def closed_loop(
             # the simulated flight's reference is the configured one: planned before the run (before READY=1)
             ctrl.preview(batch[0], make_plans(ctrl.plan_request(batch[0])))
         return ctrl
+
     kinds = (float, float, float, float, bool)  # the histories: measured yaw and rate, true yaw, command, saturated
-    excite = None if excitation_deg is None else np.broadcast_to(
-        np.asarray(excitation_deg, dtype=float).reshape(N, -1), (N, B))
+    excite = (
+        None
+        if excitation_deg is None
+        else np.broadcast_to(np.asarray(excitation_deg, dtype=float).reshape(N, -1), (N, B))
+    )
     with np.errstate(all="ignore"):
         dronecan = wire and "dronecan" in (settings.actuators, settings.attitude)
         if dronecan and (floats is False or faults.stuck_rudder is not None):
@@ -253,28 +276,49 @@ def closed_loop(
             noise = imu_noise(params, N + 1, B)
             runs = []
             for b in range(B):
-                vehicle = FloatVehicle(params, dt_s, replace(faults, k_scale=float(scales[0][b]),
-                                                              q_scale=float(scales[1][b]), p_scale=float(scales[2][b])),
-                                       noise=tuple(None if n is None else n[b] for n in noise))  # type: ignore
+                vehicle = FloatVehicle(
+                    params,
+                    dt_s,
+                    replace(
+                        faults, k_scale=float(scales[0][b]), q_scale=float(scales[1][b]), p_scale=float(scales[2][b])
+                    ),
+                    noise=tuple(None if n is None else n[b] for n in noise),
+                )  # type: ignore
 
                 def part(k: int, b: int = b) -> None:
                     if progress is not None:
                         progress((b * N + k) / (B * N))
+
                 seen = DroneCanWire(vehicle, settings) if dronecan else vehicle
-                runs.append(_loop(make_law([specs[b]]), seen, limits, tuple(x[:, b].tolist() for x in ref), 0.0,
-                                  False, dt_s, part, None if excite is None else excite[:, b].tolist(), t_ref))
+                runs.append(
+                    _loop(
+                        make_law([specs[b]]),
+                        seen,
+                        limits,
+                        tuple(x[:, b].tolist() for x in ref),
+                        0.0,
+                        False,
+                        dt_s,
+                        part,
+                        None if excite is None else excite[:, b].tolist(),
+                        t_ref,
+                    )
+                )
                 if isinstance(seen, DroneCanWire):  # the command sent: what crossed the bus (float16)
                     runs[-1] = (*runs[-1][:3], seen.wire_commands, runs[-1][4])
-            histories = [np.stack([np.fromiter(run[i], kind, N) for run in runs], axis=1)
-                         for i, kind in enumerate(kinds)]
+            histories = [
+                np.stack([np.fromiter(run[i], kind, N) for run in runs], axis=1) for i, kind in enumerate(kinds)
+            ]
         else:
             plant = YawPlant(params, dt_s, batch_shape=(B,), faults=faults)
 
             def whole(k: int) -> None:
                 if progress is not None:
                     progress(k / N)
-            run = _loop(make_law(specs), plant, limits, ref, np.zeros(B), np.zeros(B, dtype=bool), dt_s, whole, excite,
-                        t_ref)
+
+            run = _loop(
+                make_law(specs), plant, limits, ref, np.zeros(B), np.zeros(B, dtype=bool), dt_s, whole, excite, t_ref
+            )
             histories = [np.array(rows, dtype=kind).reshape(N, B) for rows, kind in zip(run, kinds, strict=True)]
     if progress is not None:
         progress(1.0)
@@ -301,14 +345,36 @@ def simulate(
     settings = settings or sim_settings(params)
     specs = [get_reference(r) if isinstance(r, str) else r for r in references]
     n_steps = [round((duration_s if duration_s is not None else s.horizon_s) / dt_s) for s in specs]
-    traj = closed_loop(law, specs, params, settings, n_steps=max(n_steps), dt_s=dt_s, wire=wire, faults=faults,
-                       progress=progress, reference_source=reference_source)
+    traj = closed_loop(
+        law,
+        specs,
+        params,
+        settings,
+        n_steps=max(n_steps),
+        dt_s=dt_s,
+        wire=wire,
+        faults=faults,
+        progress=progress,
+        reference_source=reference_source,
+    )
     out = []
     for b, (spec, n) in enumerate(zip(specs, n_steps, strict=True)):
         yt = traj.yaw_true_deg[:n, b]
-        diverged = bool(not np.all(np.isfinite(yt))
-                        or np.max(np.abs(np.nan_to_num(yt, nan=math.inf))) > DIVERGED_YAW_DEG)
-        out.append(RunRecord(spec.name, law, dt_s, traj.t_s[:n], traj.yaw_ref_deg[:n, b], traj.yaw_meas_deg[:n, b],
-                             yt, traj.rudder_deg[:n, b, None].repeat(N_RUDDERS, axis=1),
-                             traj.saturated[:n, b, None].repeat(N_RUDDERS, axis=1), diverged))
+        diverged = bool(
+            not np.all(np.isfinite(yt)) or np.max(np.abs(np.nan_to_num(yt, nan=math.inf))) > DIVERGED_YAW_DEG
+        )
+        out.append(
+            RunRecord(
+                spec.name,
+                law,
+                dt_s,
+                traj.t_s[:n],
+                traj.yaw_ref_deg[:n, b],
+                traj.yaw_meas_deg[:n, b],
+                yt,
+                traj.rudder_deg[:n, b, None].repeat(N_RUDDERS, axis=1),
+                traj.saturated[:n, b, None].repeat(N_RUDDERS, axis=1),
+                diverged,
+            )
+        )
     return out

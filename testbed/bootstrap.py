@@ -69,12 +69,16 @@ def pip_install(extras: str, latest: bool = False) -> None:
 def lock_text(freeze: str, python: str) -> str:
     """``constraints.txt`` from a ``pip freeze`` of a fresh venv: a header saying where it came from, then the pins
     (the project itself left out: it is what is being installed)."""
-    pins = sorted((line for line in freeze.splitlines()
-                   if "==" in line and not line.lower().startswith(("duav==", "-e "))), key=str.lower)
-    header = ["# The library versions the test suite was last green with; `python3 -m testbed demo|test` install",
-              "# exactly these (`--latest`: the newest releases instead).",
-              "# Regenerate: python3 -m testbed lock   (then python3 -m testbed test, and commit this file)",
-              f"# Locked with {python}."]
+    pins = sorted(
+        (line for line in freeze.splitlines() if "==" in line and not line.lower().startswith(("duav==", "-e "))),
+        key=str.lower,
+    )
+    header = [
+        "# The library versions the test suite was last green with; `python3 -m testbed demo|test` install",
+        "# exactly these (`--latest`: the newest releases instead).",
+        "# Regenerate: python3 -m testbed lock   (then python3 -m testbed test, and commit this file)",
+        f"# Locked with {python}.",
+    ]
     return "\n".join([*header, *pins]) + "\n"
 
 
@@ -86,13 +90,20 @@ def lock(args: argparse.Namespace) -> int:
         subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
         pip = [str(venv / "bin" / "python"), "-m", "pip", "--disable-pip-version-check"]
         subprocess.run([*pip, "install", "-q", f".[{ALL_EXTRAS}]"], cwd=ROOT, check=True)
-        freeze = subprocess.run([*pip, "freeze", "--all", "--exclude", "pip", "--exclude", "setuptools"],
-                                capture_output=True, text=True, check=True).stdout
-        python = subprocess.run([str(venv / "bin" / "python"), "-V"], capture_output=True, text=True,
-                                check=True).stdout.strip()
+        freeze = subprocess.run(
+            [*pip, "freeze", "--all", "--exclude", "pip", "--exclude", "setuptools"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+        python = subprocess.run(
+            [str(venv / "bin" / "python"), "-V"], capture_output=True, text=True, check=True
+        ).stdout.strip()
     CONSTRAINTS.write_text(lock_text(freeze, python))
-    say(f"wrote {CONSTRAINTS} ({sum(1 for line in CONSTRAINTS.read_text().splitlines() if '==' in line)} pins); "
-        "now run python3 -m testbed test and commit it once green")
+    say(
+        f"wrote {CONSTRAINTS} ({sum(1 for line in CONSTRAINTS.read_text().splitlines() if '==' in line)} pins); "
+        "now run python3 -m testbed test and commit it once green"
+    )
     return 0
 
 
@@ -120,8 +131,11 @@ def run_pytest(argv: list[str], seen: dict | None = None) -> tuple[int, dict[str
         if (found := tally(line)) is not None:
             counts = found
         if seen is not None and (boot := GUEST_BOOTED.search(line)):
-            seen["guest"], seen["vm_boot_s"], seen["realtime_hz"] = boot.group(1), float(boot.group(2)), float(
-                boot.group(3))
+            seen["guest"], seen["vm_boot_s"], seen["realtime_hz"] = (
+                boot.group(1),
+                float(boot.group(2)),
+                float(boot.group(3)),
+            )
         elif seen is not None and (native := NATIVE_VCAN.search(line)):
             seen["guest"], seen["realtime_hz"] = "native", float(native.group(1))
     return proc.wait(), counts
@@ -134,8 +148,7 @@ class Beside:
     def __init__(self, argv: list[str]) -> None:
         self.log = tempfile.TemporaryFile()  # noqa: SIM115 (open until collect() shows and closes it)
         self.t0 = time.monotonic()
-        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
+        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
         self.elapsed_s = 0.0
         self.waiter = threading.Thread(target=self._wait, daemon=True)
         self.waiter.start()
@@ -168,8 +181,23 @@ def build_docs(source: Path = DOCS, html: Path = DOCS_HTML) -> int:
     build step runs comes from this checkout's code); its exit code (a warning is an error)."""
     doctrees = html.parent / f"{html.name}.doctrees"
     # -j auto: the pages read in parallel, so the commands they run share the CPUs
-    cmd = [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-E", "-q", "-j", "auto", "-b", "html",
-           "-d", str(doctrees), str(source), str(html)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sphinx",
+        "-W",
+        "--keep-going",
+        "-E",
+        "-q",
+        "-j",
+        "auto",
+        "-b",
+        "html",
+        "-d",
+        str(doctrees),
+        str(source),
+        str(html),
+    ]
     return subprocess.run(cmd, cwd=ROOT).returncode
 
 
@@ -188,9 +216,11 @@ def docs(args: argparse.Namespace) -> int:
 #: the checks that are no pytest run, each counted as one test: ruff's lint, ruff's format check, the docs build
 def checks() -> dict[str, int]:
     ruff = [sys.executable, "-m", "ruff"]
-    codes = {"ruff check": subprocess.run([*ruff, "check", "."], cwd=ROOT).returncode,
-             "ruff format --check": subprocess.run([*ruff, "format", "--check", "--quiet", "."], cwd=ROOT).returncode,
-             "docs": build_docs()}
+    codes = {
+        "ruff check": subprocess.run([*ruff, "check", "."], cwd=ROOT).returncode,
+        "ruff format --check": subprocess.run([*ruff, "format", "--check", "--quiet", "."], cwd=ROOT).returncode,
+        "docs": build_docs(),
+    }
     for name, code in codes.items():
         say(f"{name}: {'ok' if code == 0 else f'FAILED (exit {code})'}")
     return codes
@@ -223,8 +253,9 @@ def test(args: argparse.Namespace) -> int:
         phases["systemd_beside"] = 1.0
     t0 = time.monotonic()
     try:
-        host_code, host = run_pytest([sys.executable, "-m", "pytest", "-m", "not vcan", "-q",
-                                      "-p", "no:cacheprovider", *host_workers()])
+        host_code, host = run_pytest(
+            [sys.executable, "-m", "pytest", "-m", "not vcan", "-q", "-p", "no:cacheprovider", *host_workers()]
+        )
     except KeyboardInterrupt:
         if beside is not None:
             beside.kill()
@@ -242,9 +273,25 @@ def test(args: argparse.Namespace) -> int:
         totals[k] = totals.get(k, 0) + v
     runner = [sys.executable, "-m", "testbed.vcan_runner", "--timeout", str(args.vcan_timeout), "--"]
     t0 = time.monotonic()
-    vcan_code, vcan = run_pytest([*runner, sys.executable, "-m", "pytest", "-m", "vcan", "-q", "-s",
-                                  "-p", "no:cacheprovider", *GUEST_PLUGINS_OFF, "--durations", "5", *VCAN_TESTS],
-                                 phases)
+    vcan_code, vcan = run_pytest(
+        [
+            *runner,
+            sys.executable,
+            "-m",
+            "pytest",
+            "-m",
+            "vcan",
+            "-q",
+            "-s",
+            "-p",
+            "no:cacheprovider",
+            *GUEST_PLUGINS_OFF,
+            "--durations",
+            "5",
+            *VCAN_TESTS,
+        ],
+        phases,
+    )
     phases["vcan_phase_s"] = time.monotonic() - t0
     for k, v in vcan.items():
         totals[k] = totals.get(k, 0) + v
@@ -256,8 +303,11 @@ def test(args: argparse.Namespace) -> int:
     print(f"checks: {check_codes}; host tests: {host}; systemd steps: {systemd}; vcan tests: {vcan}")
     print(phase_line(phases))
     print(f"{totals.get('passed', 0)} passed, {failed} failed, {totals.get('skipped', 0)} skipped")
-    return 0 if host_code == 0 and systemd_code == 0 and vcan_code == 0 and failed == 0 and not any(
-        check_codes.values()) else 1
+    return (
+        0
+        if host_code == 0 and systemd_code == 0 and vcan_code == 0 and failed == 0 and not any(check_codes.values())
+        else 1
+    )
 
 
 def phase_line(phases: dict) -> str:
@@ -271,8 +321,10 @@ def phase_line(phases: dict) -> str:
         parts.append(f"ruff and docs {phases['checks_s']:.0f} s")
     parts.append(f"host tests {phases.get('host_tests_s', 0):.0f} s")
     if "systemd_s" in phases:
-        parts.append(f"systemd {phases['systemd_s']:.0f} s" + (" (beside the host tests)"
-                                                               if phases.get("systemd_beside") else ""))
+        parts.append(
+            f"systemd {phases['systemd_s']:.0f} s"
+            + (" (beside the host tests)" if phases.get("systemd_beside") else "")
+        )
     guest = phases.get("guest", "?")
     parts += [f"{guest} guest boot {boot:.0f} s"] if boot is not None else [f"guest boot - (vcan0 {guest})"]
     rate = phases.get("realtime_hz")
@@ -289,15 +341,32 @@ def demo(args: argparse.Namespace) -> int:
     native = ensure_vcan_native()
     interface = "socketcan" if native else "virtual"
     say(f"HIL demo on {'vcan0 (SocketCAN)' if native else 'the embedded virtual bus (no vcan in this kernel)'}")
-    cmd = [sys.executable, "-m", "duav", "hil", "--interface", interface, "--reference", args.reference,
-           "--plant", "realistic", "--law", "tde-ismc,tde-ismc-smooth", "--log", str(out / "run.log"),
-           "--plot", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "duav",
+        "hil",
+        "--interface",
+        interface,
+        "--reference",
+        args.reference,
+        "--plant",
+        "realistic",
+        "--law",
+        "tde-ismc,tde-ismc-smooth",
+        "--log",
+        str(out / "run.log"),
+        "--plot",
+        str(out),
+    ]
     if not native:
         cmd.append("--lockstep")  # one process holds both nodes: lockstep keeps the timing honest
     say(" ".join(cmd[2:]))
     code = subprocess.run(cmd, cwd=ROOT).returncode
-    say(f"recordings and plots in {out} (hil_rudders.png: the paper law's rudders beside the smooth law's); "
-        f"decode one with: duav decode {out / 'run-tde-ismc.log'} | head")
+    say(
+        f"recordings and plots in {out} (hil_rudders.png: the paper law's rudders beside the smooth law's); "
+        f"decode one with: duav decode {out / 'run-tde-ismc.log'} | head"
+    )
     return code
 
 
@@ -308,36 +377,51 @@ def wheelhouse(args: argparse.Namespace) -> int:
 
 
 def add_wheelhouse_parser(sub: argparse._SubParsersAction) -> None:
-    w = sub.add_parser("wheelhouse", help="every wheel the controller needs, for an offline board without a compiler "
-                       "(arm64: what the registry lacks is built in an emulated Debian 12 root)",
-                       description="Every wheel the controller needs at run time, pinned by constraints.txt, for "
-                       "`pip install --no-index --find-links DIR duav` on a board with neither a compiler nor a "
-                       "network. Downloads what the registry has, builds what it lacks (arm64: inside an emulated "
-                       "Debian 12 arm64 root, debootstrap + qemu-user-static, kept in --cache), reuses what is "
-                       "in DIR. Run it as root from the project's venv. See docs/install-arm64.md.")
+    w = sub.add_parser(
+        "wheelhouse",
+        help="every wheel the controller needs, for an offline board without a compiler "
+        "(arm64: what the registry lacks is built in an emulated Debian 12 root)",
+        description="Every wheel the controller needs at run time, pinned by constraints.txt, for "
+        "`pip install --no-index --find-links DIR duav` on a board with neither a compiler nor a "
+        "network. Downloads what the registry has, builds what it lacks (arm64: inside an emulated "
+        "Debian 12 arm64 root, debootstrap + qemu-user-static, kept in --cache), reuses what is "
+        "in DIR. Run it as root from the project's venv. See docs/install-arm64.md.",
+    )
     w.add_argument("--arch", required=True, choices=("arm64", "x86_64"), help="the board's architecture")
     w.add_argument("dir", metavar="DIR", help="the wheelhouse directory (made if missing; wheels in it are reused)")
-    w.add_argument("--cache", default="~/.cache/duav",
-                   help="where the Debian roots are kept between runs (default: ~/.cache/duav)")
+    w.add_argument(
+        "--cache", default="~/.cache/duav", help="where the Debian roots are kept between runs (default: ~/.cache/duav)"
+    )
     w.add_argument("--root", help="the arm64 build root (default: CACHE/arm64-build)")
-    w.add_argument("--verify", action="store_true", help="then install from DIR with --no-index on a fresh board "
-                   "(arm64: a fresh copy of a Debian 12 root without a compiler, under qemu-user; x86_64: a fresh "
-                   "venv from /usr/bin/python3) and run duav controller --check-install and a 2 s virtual-bus run")
+    w.add_argument(
+        "--verify",
+        action="store_true",
+        help="then install from DIR with --no-index on a fresh board "
+        "(arm64: a fresh copy of a Debian 12 root without a compiler, under qemu-user; x86_64: a fresh "
+        "venv from /usr/bin/python3) and run duav controller --check-install and a 2 s virtual-bus run",
+    )
     w.add_argument("--keep-board", action="store_true", help="with --verify: keep the board's copy (under CACHE)")
-    w.add_argument("--write-table", action="store_true",
-                   help="rewrite testbed/arm64-wheels.txt with the run-time pins the registry has arm64 wheels of")
+    w.add_argument(
+        "--write-table",
+        action="store_true",
+        help="rewrite testbed/arm64-wheels.txt with the run-time pins the registry has arm64 wheels of",
+    )
     w.set_defaults(func=wheelhouse)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python3 -m testbed", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python3 -m testbed", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("test", help="install and run every test (host, then vcan natively or in a VM)")
     t.add_argument("--vcan-timeout", type=float, default=2400, help="limit of the vcan run incl. VM boot [s]")
     t.add_argument("--systemd-timeout", type=float, default=1500, help="limit of the systemd phase's VM [s]")
-    t.add_argument("--systemd-serial", action="store_true",
-                   help="run the systemd phase after the host tests instead of beside them")
+    t.add_argument(
+        "--systemd-serial",
+        action="store_true",
+        help="run the systemd phase after the host tests instead of beside them",
+    )
     t.set_defaults(func=test)
     d = sub.add_parser("demo", help="install and run the HIL demo")
     d.add_argument("--reference", default="c", choices=("a", "b", "c", "d"), help="reference (default: c)")
@@ -345,11 +429,14 @@ def main(argv: list[str] | None = None) -> int:
     dc = sub.add_parser("docs", help="install the docs extra and build the documentation site (warnings are errors)")
     dc.set_defaults(func=docs)
     for p in (t, d, dc):
-        p.add_argument("--latest", action="store_true", help="install the newest releases instead of the versions "
-                       f"pinned in {CONSTRAINTS.name} (to find an upstream break on purpose)")
+        p.add_argument(
+            "--latest",
+            action="store_true",
+            help="install the newest releases instead of the versions "
+            f"pinned in {CONSTRAINTS.name} (to find an upstream break on purpose)",
+        )
     lk = sub.add_parser("lock", help=f"regenerate {CONSTRAINTS.name} from the newest releases (a fresh venv)")
     lk.set_defaults(func=lock)
     add_wheelhouse_parser(sub)
     args = parser.parse_args(argv)
     return args.func(args)
-

@@ -108,9 +108,18 @@ FIRMWARE_PRELOAD = ("numpy", "can", "can.interfaces.socketcan", "cantools", "e2e
 FIRMWARE_PACKAGES = ("firmware_py",)
 #: Variables (besides every PYTHON*) read once at start-up by the interpreter or a preloaded library: a
 #: request whose value differs from the server's cannot be served by a fork and starts cold instead.
-STARTUP_ENV = ("LANG", "LC_ALL", "LC_CTYPE", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-               "NUMEXPR_NUM_THREADS", "MPLBACKEND", "MPLCONFIGDIR",
-               "DUAV_DBC")  # firmware_py.contract reads it once, at import
+STARTUP_ENV = (
+    "LANG",
+    "LC_ALL",
+    "LC_CTYPE",
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+    "MPLBACKEND",
+    "MPLCONFIGDIR",
+    "DUAV_DBC",
+)  # firmware_py.contract reads it once, at import
 #: PYTHON* variables the interpreter reads at run time (so they may differ between server and request).
 RUNTIME_PYTHON_ENV = frozenset({"PYTHONBREAKPOINT"})
 PROTOCOL_VERSION = 1
@@ -247,11 +256,15 @@ def parse_routes(value: str) -> tuple[str | None, list[tuple[list[str], str]]]:
     return default, sorted(routes, key=lambda r: -len(r[0]))
 
 
-def route_value(default: str | os.PathLike[str] | ServerHandle | None = None,
-                routes: Mapping[str, str | os.PathLike[str] | ServerHandle] | None = None) -> str:
+def route_value(
+    default: str | os.PathLike[str] | ServerHandle | None = None,
+    routes: Mapping[str, str | os.PathLike[str] | ServerHandle] | None = None,
+) -> str:
     """The ``$DUAV_FORKSERVER`` value for a default server and ``{"-m firmware_py": server, ...}`` routes."""
+
     def path(x: str | os.PathLike[str] | ServerHandle) -> str:
         return str(x.socket_path) if isinstance(x, ServerHandle) else os.fspath(x)
+
     entries = [f"{prefix}={path(target)}" for prefix, target in (routes or {}).items()]
     return ";".join([*entries, path(default)] if default is not None else entries)
 
@@ -384,9 +397,21 @@ class ForkedProcess:
     a pidfd the server sent: no pid-reuse race even after the server reaped it.
     """
 
-    def __init__(self, args: list[str], socket_path: str, *, stdin: Any, stdout: Any, stderr: Any,
-                 cwd: Any, env: Mapping[str, str] | None, text: bool, encoding: str | None,
-                 errors: str | None, start_new_session: bool) -> None:
+    def __init__(
+        self,
+        args: list[str],
+        socket_path: str,
+        *,
+        stdin: Any,
+        stdout: Any,
+        stderr: Any,
+        cwd: Any,
+        env: Mapping[str, str] | None,
+        text: bool,
+        encoding: str | None,
+        errors: str | None,
+        start_new_session: bool,
+    ) -> None:
         self.args = args
         self.pid: int = -1
         self.returncode: int | None = None
@@ -406,8 +431,16 @@ class ForkedProcess:
 
     # -- start
 
-    def _start(self, path: str, stdin: Any, stdout: Any, stderr: Any, cwd: Any,
-               env: Mapping[str, str] | None, new_session: bool) -> tuple[socket.socket, _Channel]:
+    def _start(
+        self,
+        path: str,
+        stdin: Any,
+        stdout: Any,
+        stderr: Any,
+        cwd: Any,
+        env: Mapping[str, str] | None,
+        new_session: bool,
+    ) -> tuple[socket.socket, _Channel]:
         """Send the request and take the pid; raises _Fallback (nothing started) or an OSError like Popen."""
         stdio = _resolve_stdio((stdin, stdout, stderr))
         sock: socket.socket | None = None
@@ -416,11 +449,20 @@ class ForkedProcess:
             stdio.to_close.append(cwd_fd)
             environ = dict(os.environ) if env is None else {os.fsdecode(k): os.fsdecode(v) for k, v in env.items()}
             request = {
-                "op": "spawn", "v": PROTOCOL_VERSION, "argv": self.args, "env": environ,
-                "stdio": [fd is not None for fd in stdio.child], "new_session": bool(new_session),
-                "pgid": os.getpgrp(), "umask": _current_umask(), "affinity": sorted(os.sched_getaffinity(0)),
-                "ignored": [s for s in _CATCHABLE if s not in (signal.SIGPIPE, signal.SIGXFSZ)
-                            and signal.getsignal(s) == signal.SIG_IGN],
+                "op": "spawn",
+                "v": PROTOCOL_VERSION,
+                "argv": self.args,
+                "env": environ,
+                "stdio": [fd is not None for fd in stdio.child],
+                "new_session": bool(new_session),
+                "pgid": os.getpgrp(),
+                "umask": _current_umask(),
+                "affinity": sorted(os.sched_getaffinity(0)),
+                "ignored": [
+                    s
+                    for s in _CATCHABLE
+                    if s not in (signal.SIGPIPE, signal.SIGXFSZ) and signal.getsignal(s) == signal.SIG_IGN
+                ],
                 "mask": sorted(int(s) for s in signal.pthread_sigmask(signal.SIG_BLOCK, [])),
             }
             fds = [cwd_fd, *(fd for fd in stdio.child if fd is not None)]
@@ -466,8 +508,9 @@ class ForkedProcess:
         if r_in is not None:
             self.stdin = open(r_in, "wb", -1)  # noqa: SIM115 - owned by the proxy, like Popen
             if self.text_mode:
-                self.stdin = io.TextIOWrapper(self.stdin, write_through=True, line_buffering=False,
-                                              encoding=self.encoding, errors=self.errors)
+                self.stdin = io.TextIOWrapper(
+                    self.stdin, write_through=True, line_buffering=False, encoding=self.encoding, errors=self.errors
+                )
         for name, fd in (("stdout", r_out), ("stderr", r_err)):
             if fd is not None:
                 stream: IO[Any] = open(fd, "rb", -1)  # noqa: SIM115 - owned by the proxy
@@ -579,8 +622,9 @@ class ForkedProcess:
         while streams:
             left = None if deadline is None else deadline - time.monotonic()
             if left is not None and left <= 0:
-                raise subprocess.TimeoutExpired(self.args, timeout, output=self._joined("stdout"),
-                                                stderr=self._joined("stderr"))
+                raise subprocess.TimeoutExpired(
+                    self.args, timeout, output=self._joined("stdout"), stderr=self._joined("stderr")
+                )
             for fd, _ in poller.poll(None if left is None else left * 1000):
                 name, stream = streams[fd]
                 if name == "stdin":
@@ -645,33 +689,71 @@ class ForkedProcess:
 Process = ForkedProcess | subprocess.Popen  # type: ignore[type-arg]
 
 
-def spawn(argv: Sequence[str], *, socket_path: str | os.PathLike[str], stdin: Any = None, stdout: Any = None,
-          stderr: Any = None, cwd: Any = None, env: Mapping[str, str] | None = None, text: bool = False,
-          encoding: str | None = None, errors: str | None = None,
-          start_new_session: bool = False) -> ForkedProcess:
+def spawn(
+    argv: Sequence[str],
+    *,
+    socket_path: str | os.PathLike[str],
+    stdin: Any = None,
+    stdout: Any = None,
+    stderr: Any = None,
+    cwd: Any = None,
+    env: Mapping[str, str] | None = None,
+    text: bool = False,
+    encoding: str | None = None,
+    errors: str | None = None,
+    start_new_session: bool = False,
+) -> ForkedProcess:
     """Start ``argv`` through the server at ``socket_path`` - always (ForkServerError if it cannot)."""
     args = _python_argv(argv)
     if args is None:
         raise ValueError(f"not [sys.executable, '-m'|'-c', X, ...]: {argv!r}")
     try:
-        return ForkedProcess(args, os.fspath(socket_path), stdin=stdin, stdout=stdout, stderr=stderr, cwd=cwd,
-                             env=env, text=text, encoding=encoding, errors=errors,
-                             start_new_session=start_new_session)
+        return ForkedProcess(
+            args,
+            os.fspath(socket_path),
+            stdin=stdin,
+            stdout=stdout,
+            stderr=stderr,
+            cwd=cwd,
+            env=env,
+            text=text,
+            encoding=encoding,
+            errors=errors,
+            start_new_session=start_new_session,
+        )
     except _Fallback as why:
         raise ForkServerError(str(why)) from None
 
 
-def popen(argv: Sequence[str], *, stdin: Any = None, stdout: Any = None, stderr: Any = None, cwd: Any = None,
-          env: Mapping[str, str] | None = None, text: bool = False, encoding: str | None = None,
-          errors: str | None = None, start_new_session: bool = False) -> Process:
+def popen(
+    argv: Sequence[str],
+    *,
+    stdin: Any = None,
+    stdout: Any = None,
+    stderr: Any = None,
+    cwd: Any = None,
+    env: Mapping[str, str] | None = None,
+    text: bool = False,
+    encoding: str | None = None,
+    errors: str | None = None,
+    start_new_session: bool = False,
+) -> Process:
     """``subprocess.Popen(argv, ...)``, through the fork server when ``route(argv)`` says so.
 
     Falls back to plain Popen (same arguments) whenever the server cannot serve the request: none
     configured, unreachable, or a refusal (different start-up environment or interpreter).
     """
-    kwargs: dict[str, Any] = {"stdin": stdin, "stdout": stdout, "stderr": stderr, "cwd": cwd, "env": env,
-                              "text": text, "encoding": encoding, "errors": errors,
-                              "start_new_session": start_new_session}
+    kwargs: dict[str, Any] = {
+        "stdin": stdin,
+        "stdout": stdout,
+        "stderr": stderr,
+        "cwd": cwd,
+        "env": env,
+        "text": text,
+        "encoding": encoding,
+        "errors": errors,
+        "start_new_session": start_new_session,
+    }
     path = route(argv)
     args = _python_argv(argv)
     if path is not None and args is not None:
@@ -683,10 +765,23 @@ def popen(argv: Sequence[str], *, stdin: Any = None, stdout: Any = None, stderr:
     return subprocess.Popen(argv, **kwargs)
 
 
-def run(argv: Sequence[str], *, capture_output: bool = False, text: bool = False, timeout: float | None = None,
-        check: bool = False, input: Any = None, stdin: Any = None, stdout: Any = None,
-        stderr: Any = None, cwd: Any = None, env: Mapping[str, str] | None = None, encoding: str | None = None,
-        errors: str | None = None, start_new_session: bool = False) -> subprocess.CompletedProcess[Any]:
+def run(
+    argv: Sequence[str],
+    *,
+    capture_output: bool = False,
+    text: bool = False,
+    timeout: float | None = None,
+    check: bool = False,
+    input: Any = None,
+    stdin: Any = None,
+    stdout: Any = None,
+    stderr: Any = None,
+    cwd: Any = None,
+    env: Mapping[str, str] | None = None,
+    encoding: str | None = None,
+    errors: str | None = None,
+    start_new_session: bool = False,
+) -> subprocess.CompletedProcess[Any]:
     """``subprocess.run`` on top of ``popen``: same arguments, same exceptions, same CompletedProcess."""
     if input is not None:
         if stdin is not None:
@@ -696,8 +791,18 @@ def run(argv: Sequence[str], *, capture_output: bool = False, text: bool = False
         if stdout is not None or stderr is not None:
             raise ValueError("stdout and stderr arguments may not be used with capture_output.")
         stdout = stderr = subprocess.PIPE
-    with popen(argv, stdin=stdin, stdout=stdout, stderr=stderr, cwd=cwd, env=env, text=text, encoding=encoding,
-               errors=errors, start_new_session=start_new_session) as process:
+    with popen(
+        argv,
+        stdin=stdin,
+        stdout=stdout,
+        stderr=stderr,
+        cwd=cwd,
+        env=env,
+        text=text,
+        encoding=encoding,
+        errors=errors,
+        start_new_session=start_new_session,
+    ) as process:
         try:
             out, err = process.communicate(input, timeout=timeout)
         except subprocess.TimeoutExpired:
@@ -803,8 +908,9 @@ def _purge_shadowed(server_dir: str, child_dir: str) -> None:
 def _fresh_main() -> types.ModuleType:
     """A new ``__main__`` with exactly the globals a fresh interpreter gives it."""
     main = types.ModuleType("__main__")
-    main.__dict__.update({"__loader__": importlib.machinery.BuiltinImporter, "__annotations__": {},
-                          "__builtins__": builtins})
+    main.__dict__.update(
+        {"__loader__": importlib.machinery.BuiltinImporter, "__annotations__": {}, "__builtins__": builtins}
+    )
     sys.modules["__main__"] = main
     return main
 
@@ -936,8 +1042,9 @@ def _child_main(server: _Server, conn: socket.socket, req: dict[str, Any], fds: 
         time.tzset()
         unbuffered = bool(os.environ.get("PYTHONUNBUFFERED"))
         names = ("<stdin>", "<stdout>", "<stderr>")
-        streams = [_make_stdio(n, n > 0, names[n], enc, err, unbuffered)
-                   for n, (enc, err) in enumerate(server.stdio_params)]
+        streams = [
+            _make_stdio(n, n > 0, names[n], enc, err, unbuffered) for n, (enc, err) in enumerate(server.stdio_params)
+        ]
         sys.stdin, sys.stdout, sys.stderr = streams
         sys.__stdin__, sys.__stdout__, sys.__stderr__ = streams  # type: ignore[misc]
         argv = req["argv"]
@@ -1021,9 +1128,10 @@ class _Server:
         self.stop_requests = 0
         self.wake_r, self.wake_w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
         self.path0: str | None = sys.path[0] if sys.path and not sys.flags.safe_path else None
-        self.stdio_params = [(getattr(s, "encoding", None) or _text_encoding(), getattr(s, "errors", None) or d)
-                             for s, d in ((sys.stdin, "strict"), (sys.stdout, "strict"),
-                                          (sys.stderr, "backslashreplace"))]
+        self.stdio_params = [
+            (getattr(s, "encoding", None) or _text_encoding(), getattr(s, "errors", None) or d)
+            for s, d in ((sys.stdin, "strict"), (sys.stdout, "strict"), (sys.stderr, "backslashreplace"))
+        ]
         self.startup_env = {k: _env_value(os.environ, k) for k in _startup_keys(os.environ)}
         self.info: dict[str, Any] = {"pid": os.getpid(), "executable": sys.executable, "version": sys.version}
         self.unrequested: list[str] = []  # modules only the server's own start-up imported: hidden from children
@@ -1072,8 +1180,10 @@ class _Server:
         self.info.update(preloaded=loaded, failed=failed, preload_s=round(seconds, 3), modules=len(sys.modules))
         if threading.active_count() > 1:
             _log(f"warning: preloading started {threading.active_count() - 1} Python thread(s); fork is unsafe")
-        _log(f"preloaded {len(loaded)} modules ({len(sys.modules)} in sys.modules) in {seconds:.2f} s; "
-             f"{len(failed)} failed; ready")
+        _log(
+            f"preloaded {len(loaded)} modules ({len(sys.modules)} in sys.modules) in {seconds:.2f} s; "
+            f"{len(failed)} failed; ready"
+        )
 
     def install_signals(self) -> None:
         signal.set_wakeup_fd(self.wake_w, warn_on_full_buffer=False)
@@ -1081,6 +1191,7 @@ class _Server:
 
         def stop(signum: int, _frame: object) -> None:
             self.stop_requests += 1
+
         for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
             signal.signal(sig, stop)
 
@@ -1099,8 +1210,9 @@ class _Server:
             if self.stop_requests and self.listener is not None:
                 self._close_listener()
                 deadline = time.monotonic() + self.drain_timeout_s
-            if self.stop_requests and (self.stop_requests > 1 or not self._live_requesters()
-                                       or time.monotonic() >= (deadline or 0)):
+            if self.stop_requests and (
+                self.stop_requests > 1 or not self._live_requesters() or time.monotonic() >= (deadline or 0)
+            ):
                 break
             poller = select.poll()
             poller.register(self.wake_r, select.POLLIN)
@@ -1130,8 +1242,10 @@ class _Server:
             st = os.stat(self.path)
             if (st.st_dev, st.st_ino) == self.inode:
                 os.unlink(self.path)
-        _log(f"stopping: no longer listening; {len(self.children)} child(ren) running, "
-             f"{self._live_requesters()} requester(s) waiting")
+        _log(
+            f"stopping: no longer listening; {len(self.children)} child(ren) running, "
+            f"{self._live_requesters()} requester(s) waiting"
+        )
 
     def _shutdown(self) -> int:
         self._reap()
@@ -1287,8 +1401,9 @@ def _ensure_std_fds() -> None:
             os.open(os.devnull, os.O_RDWR)
 
 
-def serve(socket_path: str, preload: Sequence[str], *, drain_timeout_s: float = 5.0,
-          parent_pid: int | None = None) -> int:
+def serve(
+    socket_path: str, preload: Sequence[str], *, drain_timeout_s: float = 5.0, parent_pid: int | None = None
+) -> int:
     """Run a server in this process until SIGTERM/SIGINT/SIGHUP (or its parent's death); exit code."""
     _ensure_std_fds()
     server = _Server(os.path.abspath(socket_path), drain_timeout_s, parent_pid)
@@ -1382,12 +1497,19 @@ class ServerHandle:
         self.stop()
 
 
-def start_server(socket_path: str | os.PathLike[str] | None = None, *, preload: Sequence[str] | None = None,
-                 project_packages: Sequence[str] | None = None, wait_listening: bool = True,
-                 wait_ready: bool = True, timeout: float = 600.0,
-                 log_path: str | os.PathLike[str] | None = None,
-                 cwd: str | os.PathLike[str] | None = None, env: Mapping[str, str] | None = None,
-                 drain_timeout_s: float = 5.0) -> ServerHandle:
+def start_server(
+    socket_path: str | os.PathLike[str] | None = None,
+    *,
+    preload: Sequence[str] | None = None,
+    project_packages: Sequence[str] | None = None,
+    wait_listening: bool = True,
+    wait_ready: bool = True,
+    timeout: float = 600.0,
+    log_path: str | os.PathLike[str] | None = None,
+    cwd: str | os.PathLike[str] | None = None,
+    env: Mapping[str, str] | None = None,
+    drain_timeout_s: float = 5.0,
+) -> ServerHandle:
     """Start ``python -m testbed.forkserver serve`` and return once its socket accepts connections.
 
     ``preload``/``project_packages`` default to DEFAULT_PRELOAD / PROJECT_PACKAGES (whose modules on
@@ -1407,16 +1529,26 @@ def start_server(socket_path: str | os.PathLike[str] | None = None, *, preload: 
     if len(os.fsencode(str(path))) > _UNIX_PATH_MAX:
         raise ValueError(f"socket path longer than {_UNIX_PATH_MAX} bytes (AF_UNIX limit): {path}")
     log = Path(log_path) if log_path is not None else path.with_name(path.name + ".log")
-    argv = [sys.executable, "-m", "testbed.forkserver", "serve", "--socket", str(path), "--exit-with-parent",
-            "--drain-timeout", str(drain_timeout_s)]
+    argv = [
+        sys.executable,
+        "-m",
+        "testbed.forkserver",
+        "serve",
+        "--socket",
+        str(path),
+        "--exit-with-parent",
+        "--drain-timeout",
+        str(drain_timeout_s),
+    ]
     if preload is not None:
         argv += ["--preload", ",".join(preload)]
     if project_packages is not None:
         argv += ["--project-packages", ",".join(project_packages)]
     server_env = {k: v for k, v in (os.environ if env is None else env).items() if k != ENV_VAR}
     with log.open("ab") as log_fh:
-        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log_fh, stderr=subprocess.STDOUT,
-                                cwd=cwd, env=server_env)
+        proc = subprocess.Popen(
+            argv, stdin=subprocess.DEVNULL, stdout=log_fh, stderr=subprocess.STDOUT, cwd=cwd, env=server_env
+        )
     handle = ServerHandle(proc, path, log, _own_dir=own_dir)
     if not wait_listening:
         return handle
@@ -1449,6 +1581,7 @@ def serving(socket_path: str | os.PathLike[str] | None = None, **kwargs: Any) ->
 
 # --------------------------------------------------------------------------- bench + CLI
 
+
 def _bench_cases() -> list[tuple[str, ...]]:
     """``python -c pass``, the heavy imports, and the CLI's ``controller --help`` (old or new layout)."""
     try:
@@ -1477,20 +1610,28 @@ def bench(cases: Sequence[Sequence[str]], repeat: int, socket_path: str | None) 
         socket_path = str(handle.socket_path)
     ready_s = time.perf_counter() - t0
     info = ping(socket_path, timeout=600)
-    print(f"server ready in {ready_s:.2f} s (preload {info.get('preload_s')} s, {info.get('modules')} modules)",
-          flush=True)
+    print(
+        f"server ready in {ready_s:.2f} s (preload {info.get('preload_s')} s, {info.get('modules')} modules)",
+        flush=True,
+    )
     rows = []
     try:
         for case in cases:
             argv = [sys.executable, *case]
             cold = [_timed(lambda a: subprocess.run(a, capture_output=True, text=True), argv) for _ in range(repeat)]
             warm = [_timed(lambda a: _run_spawned(a, socket_path), argv) for _ in range(repeat)]
-            row = {"case": " ".join(case), "cold_s": cold, "fork_s": warm,
-                   "speedup": statistics.median(cold) / statistics.median(warm)}
+            row = {
+                "case": " ".join(case),
+                "cold_s": cold,
+                "fork_s": warm,
+                "speedup": statistics.median(cold) / statistics.median(warm),
+            }
             rows.append(row)
-            print(f"{row['case'][:60]:60s} cold median {statistics.median(cold):8.3f} s (min {min(cold):.3f})   "
-                  f"fork median {statistics.median(warm):8.3f} s (min {min(warm):.3f})   x{row['speedup']:.0f}",
-                  flush=True)
+            print(
+                f"{row['case'][:60]:60s} cold median {statistics.median(cold):8.3f} s (min {min(cold):.3f})   "
+                f"fork median {statistics.median(warm):8.3f} s (min {min(warm):.3f})   x{row['speedup']:.0f}",
+                flush=True,
+            )
     finally:
         if handle is not None:
             handle.stop()
@@ -1513,13 +1654,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("serve", help="run a fork server on a UNIX socket")
     p.add_argument("--socket", required=True, help="socket path (<= 107 bytes; put it in a private directory)")
-    p.add_argument("--preload", type=_split, default=list(DEFAULT_PRELOAD),
-                   help=f"comma-separated modules to import once (default: {','.join(DEFAULT_PRELOAD)})")
-    p.add_argument("--project-packages", type=_split, default=list(PROJECT_PACKAGES),
-                   help=f"packages whose modules on disk are preloaded too (default: {','.join(PROJECT_PACKAGES)}; "
-                   "'' for none)")
-    p.add_argument("--drain-timeout", type=float, default=5.0, metavar="S",
-                   help="on SIGTERM, keep reporting exit statuses to waiting requesters this long (default 5)")
+    p.add_argument(
+        "--preload",
+        type=_split,
+        default=list(DEFAULT_PRELOAD),
+        help=f"comma-separated modules to import once (default: {','.join(DEFAULT_PRELOAD)})",
+    )
+    p.add_argument(
+        "--project-packages",
+        type=_split,
+        default=list(PROJECT_PACKAGES),
+        help=f"packages whose modules on disk are preloaded too (default: {','.join(PROJECT_PACKAGES)}; '' for none)",
+    )
+    p.add_argument(
+        "--drain-timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="on SIGTERM, keep reporting exit statuses to waiting requesters this long (default 5)",
+    )
     p.add_argument("--exit-with-parent", action="store_true", help="stop when the parent process dies")
     p = sub.add_parser("ping", help="print a server's info as JSON once it is ready")
     p.add_argument("--socket", required=True)
@@ -1531,8 +1684,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.cmd == "serve":
         modules = [*args.preload, *project_modules(args.project_packages)]
-        return serve(args.socket, modules, drain_timeout_s=args.drain_timeout,
-                     parent_pid=os.getppid() if args.exit_with_parent else None)
+        return serve(
+            args.socket,
+            modules,
+            drain_timeout_s=args.drain_timeout,
+            parent_pid=os.getppid() if args.exit_with_parent else None,
+        )
     if args.cmd == "ping":
         print(json.dumps(ping(args.socket, args.timeout), indent=2))
         return 0

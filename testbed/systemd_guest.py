@@ -28,8 +28,17 @@ from pathlib import Path
 
 UNIT = "duav-controller.service"
 #: what ``systemctl show`` is asked for at every snapshot
-PROPERTIES = ("ActiveState", "SubState", "MainPID", "NRestarts", "Result", "StatusText", "ExecMainCode",
-              "ExecMainStatus", "UnitFileState")
+PROPERTIES = (
+    "ActiveState",
+    "SubState",
+    "MainPID",
+    "NRestarts",
+    "Result",
+    "StatusText",
+    "ExecMainCode",
+    "ExecMainStatus",
+    "UnitFileState",
+)
 #: progress lines on the console carry this prefix; the host forwards them live
 PREFIX = "[duav-ci]"
 #: the guest's own scratch space (a tmpfs), for what is written often (the capture) before it is copied to the share
@@ -75,9 +84,11 @@ def tracking(props: dict[str, str]) -> bool:
     return running(props) and props.get("StatusText", "").startswith("TRACKING")
 
 
-def wait_for(done: Callable[[dict[str, str]], bool], timeout_s: float,
-             hopeless: Callable[[dict[str, str]], bool] = lambda p: p.get("ActiveState") == "failed"
-             ) -> dict[str, str]:
+def wait_for(
+    done: Callable[[dict[str, str]], bool],
+    timeout_s: float,
+    hopeless: Callable[[dict[str, str]], bool] = lambda p: p.get("ActiveState") == "failed",
+) -> dict[str, str]:
     """Poll ``systemctl show`` until ``done`` holds, ``hopeless`` holds, or ``timeout_s`` passes; the last snapshot
     (with ``waited_s`` and ``outcome``: done, hopeless or timeout)."""
     t0 = time.monotonic()
@@ -131,11 +142,12 @@ def prepare_filesystem(venv_tag: str) -> dict:
     for sub in ("etc-upper", "etc-work"):
         (WORK / sub).mkdir(exist_ok=True)
     overlay = f"lowerdir=/etc,upperdir={WORK / 'etc-upper'},workdir={WORK / 'etc-work'}"
-    commands = [["mount", "-t", "overlay", "overlay", "-o", overlay, "/etc"],
-                ["mount", "-t", "tmpfs", "-o", "mode=0755", "tmpfs", "/opt"],
-                ["mkdir", "/opt/duav"],
-                ["mount", "-t", "9p", "-o", "trans=virtio,version=9p2000.L,msize=262144,cache=loose,ro", venv_tag,
-                 "/opt/duav"]]
+    commands = [
+        ["mount", "-t", "overlay", "overlay", "-o", overlay, "/etc"],
+        ["mount", "-t", "tmpfs", "-o", "mode=0755", "tmpfs", "/opt"],
+        ["mkdir", "/opt/duav"],
+        ["mount", "-t", "9p", "-o", "trans=virtio,version=9p2000.L,msize=262144,cache=loose,ro", venv_tag, "/opt/duav"],
+    ]
     records = [run(argv) for argv in commands]
     for record in records:
         if record["rc"] != 0:
@@ -187,8 +199,11 @@ def run_steps(share: Path, spec: dict, steps: Steps, children: list[subprocess.P
     step = steps.begin("install")
     step["python"] = os.path.realpath("/opt/duav/bin/python3")
     install_file(step, files / "controller.toml", "/etc/duav/controller.toml")
-    Steps.cmd(step, ["/opt/duav/bin/duav", "controller", "--check-install", "--check-config",
-                     "/etc/duav/controller.toml"], timeout=300)
+    Steps.cmd(
+        step,
+        ["/opt/duav/bin/duav", "controller", "--check-install", "--check-config", "/etc/duav/controller.toml"],
+        timeout=300,
+    )
     steps.end(step)
 
     # -- the unit, the test's drop-in, enabled while can0 does not exist yet (and systemd-networkd, not started)
@@ -204,8 +219,9 @@ def run_steps(share: Path, spec: dict, steps: Steps, children: list[subprocess.P
 
     # -- can0 appears (networkd creates it from the test's .netdev): nobody starts the unit, it starts itself
     step = steps.begin("starts-on-can0")
-    candump = subprocess.Popen(["candump", "-L", "any"], stdout=(WORK / "candump.log").open("w"),
-                               stderr=subprocess.STDOUT)
+    candump = subprocess.Popen(
+        ["candump", "-L", "any"], stdout=(WORK / "candump.log").open("w"), stderr=subprocess.STDOUT
+    )
     children.append(candump)
     install_file(step, files / "80-can0.network", "/etc/systemd/network/80-can0.network")
     install_file(step, files / "70-can0-test.netdev", "/etc/systemd/network/70-can0-test.netdev")
@@ -214,8 +230,13 @@ def run_steps(share: Path, spec: dict, steps: Steps, children: list[subprocess.P
     while not Path("/sys/class/net/can0").exists() and time.monotonic() < deadline:
         time.sleep(0.2)
     Steps.cmd(step, ["ip", "-details", "link", "show", "can0"])
-    plant = subprocess.Popen(spec["plant"], cwd=share / "src", stdout=(WORK / "plant.log").open("w"),
-                             stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    plant = subprocess.Popen(
+        spec["plant"],
+        cwd=share / "src",
+        stdout=(WORK / "plant.log").open("w"),
+        stderr=subprocess.STDOUT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     children.append(plant)
     step["snapshots"]["after"] = wait_for(lambda p: p.get("ActiveState") != "inactive", START_S)
     steps.end(step)
@@ -258,8 +279,11 @@ def run_steps(share: Path, spec: dict, steps: Steps, children: list[subprocess.P
     Steps.cmd(step, ["systemctl", "reset-failed", UNIT])
     Steps.cmd(step, ["systemctl", "start", "--no-block", UNIT])
     # more restarts than the start limit's burst allows means the limit will never stop it
-    step["snapshots"]["after"] = wait_for(lambda p: p.get("ActiveState") == "failed", BROKEN_S,
-                                          hopeless=lambda p: int(p.get("NRestarts") or 0) > START_LIMIT_BURST)
+    step["snapshots"]["after"] = wait_for(
+        lambda p: p.get("ActiveState") == "failed",
+        BROKEN_S,
+        hopeless=lambda p: int(p.get("NRestarts") or 0) > START_LIMIT_BURST,
+    )
     steps.end(step)
 
 

@@ -126,8 +126,10 @@ def say(text: str) -> None:
 def guest_config(shipped: str) -> str:
     """The shipped ``controller.toml`` as the user edits it ("uncomment only what differs"): ``rate_hz`` at the
     rate the TCG guest sustains, the feedback timeout at five periods of it."""
-    edits = {"# rate_hz = 1000.0": f"rate_hz = {RATE_HZ:.1f}",
-             "# feedback_timeout_ms = 20.0": f"feedback_timeout_ms = {FEEDBACK_TIMEOUT_MS:.1f}"}
+    edits = {
+        "# rate_hz = 1000.0": f"rate_hz = {RATE_HZ:.1f}",
+        "# feedback_timeout_ms = 20.0": f"feedback_timeout_ms = {FEEDBACK_TIMEOUT_MS:.1f}",
+    }
     for commented, line in edits.items():
         if shipped.count(f"\n{commented}\n") != 1:
             raise RunnerError(f"deploy/controller.toml has no line {commented!r} to uncomment: update the test")
@@ -144,25 +146,30 @@ def generator_script(scratch: Path) -> str:
     share = GUEST_SHARE
     units = {
         "tmp.mount": "[Unit]\nDescription=/tmp in the guest's memory (the host's is read-only)\n"
-                     "Before=local-fs.target\n[Mount]\nWhat=tmpfs\nWhere=/tmp\nType=tmpfs\n"
-                     "Options=mode=1777,nosuid,nodev\n",
+        "Before=local-fs.target\n[Mount]\nWhat=tmpfs\nWhere=/tmp\nType=tmpfs\n"
+        "Options=mode=1777,nosuid,nodev\n",
         "var-tmp.mount": "[Unit]\nDescription=/var/tmp in the guest's memory (the host's is read-only)\n"
-                         "Before=local-fs.target\n[Mount]\nWhat=tmpfs\nWhere=/var/tmp\nType=tmpfs\n"
-                         "Options=mode=1777,nosuid,nodev\n",
+        "Before=local-fs.target\n[Mount]\nWhat=tmpfs\nWhere=/var/tmp\nType=tmpfs\n"
+        "Options=mode=1777,nosuid,nodev\n",
         f"{share[1:].replace('/', '-')}.mount": f"[Unit]\nDescription=the systemd CI phase's share ({scratch})\n"
-                                                f"Before=local-fs.target\n[Mount]\nWhat={SHARE_TAG}\n"
-                                                f"Where={share}\nType=9p\n"
-                                                "Options=trans=virtio,version=9p2000.L,msize=262144\n",
+        f"Before=local-fs.target\n[Mount]\nWhat={SHARE_TAG}\n"
+        f"Where={share}\nType=9p\n"
+        "Options=trans=virtio,version=9p2000.L,msize=262144\n",
         TEST_UNIT: "[Unit]\nDescription=duav systemd CI phase (testbed/systemd_guest.py)\n"
-                   f"RequiresMountsFor={share} /tmp /var/tmp\nAfter=systemd-udevd.service dbus.socket\n"
-                   "SuccessAction=poweroff-force\nFailureAction=poweroff-force\n"
-                   f"[Service]\nType=exec\nExecStart={SYSTEM_PYTHON} -u {share}/guest.py {share}\n"
-                   "StandardOutput=journal+console\nStandardError=journal+console\nTimeoutStartSec=infinity\n",
+        f"RequiresMountsFor={share} /tmp /var/tmp\nAfter=systemd-udevd.service dbus.socket\n"
+        "SuccessAction=poweroff-force\nFailureAction=poweroff-force\n"
+        f"[Service]\nType=exec\nExecStart={SYSTEM_PYTHON} -u {share}/guest.py {share}\n"
+        "StandardOutput=journal+console\nStandardError=journal+console\nTimeoutStartSec=infinity\n",
         TEST_TARGET: "[Unit]\nDescription=duav systemd CI phase\n"
-                     f"Requires=basic.target {TEST_UNIT}\nAfter=basic.target\n",
+        f"Requires=basic.target {TEST_UNIT}\nAfter=basic.target\n",
     }
-    lines = ["#!/bin/sh", "# The systemd CI phase's generator (testbed/systemd_runner.py): $2 is the early directory.",
-             "set -e", 'early="$2"', 'mkdir -p "$early/local-fs.target.requires"']
+    lines = [
+        "#!/bin/sh",
+        "# The systemd CI phase's generator (testbed/systemd_runner.py): $2 is the early directory.",
+        "set -e",
+        'early="$2"',
+        'mkdir -p "$early/local-fs.target.requires"',
+    ]
     for name, text in units.items():
         lines += [f"cat > \"$early/{name}\" <<'EOF'", text.rstrip("\n"), "EOF"]
         if name.endswith(".mount"):
@@ -174,8 +181,13 @@ def generator_script(scratch: Path) -> str:
 def checkout_files(root: Path = ROOT) -> list[str]:
     """The checkout's files (tracked and new, never ignored): what the wheel is built from (a stale build/ or
     out/ stays out)."""
-    res = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=root,
-                         capture_output=True, check=False, timeout=60)
+    res = subprocess.run(
+        ["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
+        cwd=root,
+        capture_output=True,
+        check=False,
+        timeout=60,
+    )
     if res.returncode != 0:
         raise RunnerError(f"git ls-files failed in {root}: {res.stderr.decode().strip()}")
     return [n for n in res.stdout.decode().split("\0") if n and (root / n).is_file()]
@@ -201,12 +213,14 @@ def build_venv(scratch: Path, wheel: Path, python: str = SYSTEM_PYTHON) -> Path:
     if not Path(python).exists():
         raise RunnerError(f"no {python}: apt-get install python3 python3-venv")
     copy = scratch / "opt-duav"
-    script = " && ".join([
-        "mount -t tmpfs -o mode=0755 tmpfs /opt",
-        f"{python} -m venv /opt/duav",
-        f"/opt/duav/bin/pip install -q --disable-pip-version-check -c {ROOT / 'constraints.txt'} {wheel}",
-        f"cp -a /opt/duav {copy}",
-    ])
+    script = " && ".join(
+        [
+            "mount -t tmpfs -o mode=0755 tmpfs /opt",
+            f"{python} -m venv /opt/duav",
+            f"/opt/duav/bin/pip install -q --disable-pip-version-check -c {ROOT / 'constraints.txt'} {wheel}",
+            f"cp -a /opt/duav {copy}",
+        ]
+    )
     unshare = ["unshare", "--mount", "--propagation", "private"]
     if os.geteuid() != 0:
         unshare.insert(1, "--map-root-user")
@@ -236,9 +250,26 @@ def stage_files(scratch: Path, unit: Path) -> None:
 def plant_argv() -> list[str]:
     """The plant node on can0 in real time at the test's rate, run in the guest from the checkout's copy with this
     interpreter (it has the harness's scipy; the venv under test holds the controller alone)."""
-    return [sys.executable, "-m", "duav", "plant", "--interface", "socketcan", "--channel", "can0",
-            "--rate-hz", str(RATE_HZ), "--plant", "realistic", "--reference", "c", "--law", LAW,
-            "--duration", "86400"]
+    return [
+        sys.executable,
+        "-m",
+        "duav",
+        "plant",
+        "--interface",
+        "socketcan",
+        "--channel",
+        "can0",
+        "--rate-hz",
+        str(RATE_HZ),
+        "--plant",
+        "realistic",
+        "--reference",
+        "c",
+        "--law",
+        LAW,
+        "--duration",
+        "86400",
+    ]
 
 
 def prepare(scratch: Path, unit: Path, python: str = SYSTEM_PYTHON) -> None:
@@ -248,12 +279,15 @@ def prepare(scratch: Path, unit: Path, python: str = SYSTEM_PYTHON) -> None:
     src.mkdir()
     dist.mkdir()
     copy_checkout(src)
-    _check([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(dist), str(src)], "pip wheel",
-           timeout=600)
+    _check(
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(dist), str(src)], "pip wheel", timeout=600
+    )
     (wheel,) = dist.glob("duav-*.whl")
     build_venv(scratch, wheel, python)
-    _check([sys.executable, "-m", "compileall", "-q", str(src / "firmware_py"), str(src / "hil"),
-            str(src / "duav.py")], "byte-compiling the plant's copy")
+    _check(
+        [sys.executable, "-m", "compileall", "-q", str(src / "firmware_py"), str(src / "hil"), str(src / "duav.py")],
+        "byte-compiling the plant's copy",
+    )
     stage_files(scratch, unit)
     say(f"prepared {scratch} in {time.monotonic() - t0:.0f} s (wheel {wheel.name}, venv from {python})")
 
@@ -261,11 +295,23 @@ def prepare(scratch: Path, unit: Path, python: str = SYSTEM_PYTHON) -> None:
 def vng_argv(vng: Path, kernel: Path, scratch: Path) -> list[str]:
     if any(c.isspace() or c in ",:" for c in str(scratch)):
         raise RunnerError(f"{scratch}: the phase's directory must have no blanks, commas or colons (qemu, 9p)")
-    return [str(vng), "-r", str(kernel), "--disable-kvm", "--force-9p", "--cpus", str(VM_CPUS),
-            "--memory", VM_MEMORY, "--systemd", "--append", f"SYSTEMD_GENERATOR_PATH={scratch / 'generator'}",
-            f"--qemu-opts=-virtfs local,path={scratch},mount_tag={SHARE_TAG},security_model=none,multidevs=remap "
-            f"-virtfs local,path={scratch / 'opt-duav'},mount_tag={VENV_TAG},security_model=none,readonly=on,"
-            "multidevs=remap"]
+    return [
+        str(vng),
+        "-r",
+        str(kernel),
+        "--disable-kvm",
+        "--force-9p",
+        "--cpus",
+        str(VM_CPUS),
+        "--memory",
+        VM_MEMORY,
+        "--systemd",
+        "--append",
+        f"SYSTEMD_GENERATOR_PATH={scratch / 'generator'}",
+        f"--qemu-opts=-virtfs local,path={scratch},mount_tag={SHARE_TAG},security_model=none,multidevs=remap "
+        f"-virtfs local,path={scratch / 'opt-duav'},mount_tag={VENV_TAG},security_model=none,readonly=on,"
+        "multidevs=remap",
+    ]
 
 
 @dataclass
@@ -283,8 +329,14 @@ def boot(argv: list[str], scratch: Path, timeout_s: float) -> Boot:
     up: list[float] = []
     env = {**os.environ, "HOME": str(scratch / "home")}  # virtme-ng's per-run directory goes there, not to ~
     with (scratch / "console.log").open("wb") as console:
-        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                env=env, start_new_session=True)
+        proc = subprocess.Popen(
+            argv,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
         assert proc.stdout is not None
 
         def pump() -> None:
@@ -292,7 +344,7 @@ def boot(argv: list[str], scratch: Path, timeout_s: float) -> Boot:
                 console.write(raw)
                 line = re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", raw.decode("utf-8", "replace")).strip()
                 if guest.PREFIX in line:
-                    text = line[line.index(guest.PREFIX) + len(guest.PREFIX):].strip()
+                    text = line[line.index(guest.PREFIX) + len(guest.PREFIX) :].strip()
                     if not up:
                         up.append(time.monotonic() - t0)
                     say(f"guest {time.monotonic() - t0:5.0f} s: {text}")
@@ -346,8 +398,9 @@ def read_journal(path: Path) -> list[tuple[float, str, str]]:
         message = entry.get("MESSAGE")
         if isinstance(message, list):  # journald gives non-UTF-8 text as a byte array
             message = bytes(message).decode("utf-8", "replace")
-        entries.append((int(entry.get("__REALTIME_TIMESTAMP", 0)) / 1e6, str(entry.get("SYSLOG_IDENTIFIER", "")),
-                        str(message)))
+        entries.append(
+            (int(entry.get("__REALTIME_TIMESTAMP", 0)) / 1e6, str(entry.get("SYSLOG_IDENTIFIER", "")), str(message))
+        )
     return entries
 
 
@@ -364,8 +417,11 @@ def parse_decoded(text: str) -> list[Frame]:
         neutral = None
         if m.group(2) == "101":
             rudders = re.search(r"rudder_deg=\(([^)]*)\)", line)
-            values = ([float(v) for v in rudders.group(1).split(",")] if rudders else
-                      [float(v) for v in re.findall(r"RUDDER_[1-4]=(-?[\d.e+-]+)", line)])
+            values = (
+                [float(v) for v in rudders.group(1).split(",")]
+                if rudders
+                else [float(v) for v in re.findall(r"RUDDER_[1-4]=(-?[\d.e+-]+)", line)]
+            )
             neutral = len(values) == 4 and all(v == 0.0 for v in values)
         frames.append(Frame(float(m.group(1)), int(m.group(2), 16), neutral))
     return frames
@@ -375,8 +431,14 @@ def decode_capture(path: Path) -> list[Frame]:
     """The controller's frames in a ``candump -L`` capture, decoded by the checkout's own ``duav decode``."""
     if not path.exists() or path.stat().st_size == 0:
         return []
-    res = subprocess.run([sys.executable, "-m", "duav", "decode", str(path)], cwd=ROOT, capture_output=True,
-                         text=True, check=False, timeout=600)
+    res = subprocess.run(
+        [sys.executable, "-m", "duav", "decode", str(path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=600,
+    )
     return parse_decoded(res.stdout)
 
 
@@ -407,8 +469,7 @@ class Evidence:
 
     def __init__(self, results: Path, frames: list[Frame] | None = None) -> None:
         path = results / "steps.json"
-        self.steps: dict[str, dict] = ({s["name"]: s for s in json.loads(path.read_text())} if path.exists()
-                                       else {})
+        self.steps: dict[str, dict] = {s["name"]: s for s in json.loads(path.read_text())} if path.exists() else {}
         self.journal = read_journal(results / "journal-unit.json")
         self.frames = decode_capture(results / "candump.log") if frames is None else frames
 
@@ -439,8 +500,9 @@ def _tail(messages: list[str], n: int = 3) -> str:
 
 
 def _command(step: dict, word: str) -> dict:
-    return next((c for c in step["commands"] if word in " ".join(c["argv"])),
-                {"argv": [word], "rc": None, "out": "(not run)"})
+    return next(
+        (c for c in step["commands"] if word in " ".join(c["argv"])), {"argv": [word], "rc": None, "out": "(not run)"}
+    )
 
 
 def judge_install(ev: Evidence, step: dict) -> tuple[bool, str]:
@@ -461,11 +523,11 @@ def judge_enable(ev: Evidence, step: dict) -> tuple[bool, str]:
     enable, enabled = _command(step, "enable"), _command(step, "is-enabled")
     problems = []
     if enable["rc"] != 0 or enabled["out"] != "enabled":
-        problems.append(f"systemctl enable exit {enable['rc']} ({enable['out'][-200:]}), is-enabled "
-                        f"{enabled['out']!r}")
+        problems.append(f"systemctl enable exit {enable['rc']} ({enable['out'][-200:]}), is-enabled {enabled['out']!r}")
     if step.get("can0_before") or not after or after.get("ActiveState") != "inactive":
-        problems.append(f"before can0 exists the unit must be inactive: can0 {step.get('can0_before')}, "
-                        f"{_state(after)}")
+        problems.append(
+            f"before can0 exists the unit must be inactive: can0 {step.get('can0_before')}, {_state(after)}"
+        )
     return not problems, "; ".join(problems) or "enabled, inactive while can0 does not exist"
 
 
@@ -491,10 +553,11 @@ def judge_ready(ev: Evidence, step: dict) -> tuple[bool, str]:
     if not _is_tracking(after):
         problems.append(f"not READY and TRACKING: {_state(after)}; journal: {ev.said(step)}")
     elif after.get("NRestarts") != "0":
-        problems.append(f"restarted on its way to READY: {_state(after)}; journal: "
-                        f"{_tail(_find(messages, r'duav-controller|Failed|timed out|Watchdog'))}")
-    if not problems and not _find(messages + ev.messages(ev.steps.get("starts-on-can0", step)),
-                                  STARTED):
+        problems.append(
+            f"restarted on its way to READY: {_state(after)}; journal: "
+            f"{_tail(_find(messages, r'duav-controller|Failed|timed out|Watchdog'))}"
+        )
+    if not problems and not _find(messages + ev.messages(ev.steps.get("starts-on-can0", step)), STARTED):
         problems.append("no 'Started duav yaw controller' (READY=1) in the journal")
     return not problems, "; ".join(problems) or f"READY: {_state(after)}"
 
@@ -505,27 +568,35 @@ def _judge_restart(ev: Evidence, step: dict, expected: list[tuple[str, str]]) ->
     if not before or not guest.running(before) or before.get("MainPID") in (None, "", "0"):
         return False, f"not running before the signal: {_state(before)}; journal: {ev.said(step)}"
     if not gone or gone.get("outcome") != "done":
-        return False, (f"MainPID {before.get('MainPID')} was never replaced: {_state(gone)}; journal: "
-                       f"{ev.said(step)}")
-    problems = [f"no {what} in the journal" for what, pattern in expected
-                if not _find(messages, pattern.format(pid=before.get("MainPID")))]
+        return False, (f"MainPID {before.get('MainPID')} was never replaced: {_state(gone)}; journal: {ev.said(step)}")
+    problems = [
+        f"no {what} in the journal"
+        for what, pattern in expected
+        if not _find(messages, pattern.format(pid=before.get("MainPID")))
+    ]
     if after is None or not _is_tracking(after):
         problems.append(f"not tracking again after the restart: {_state(after)}")
     elif int(after.get("NRestarts", -1)) != int(before.get("NRestarts", 0)) + 1:
         problems.append(f"NRestarts {before.get('NRestarts')} -> {after.get('NRestarts')}, not one restart")
-    detail = (f"MainPID {before.get('MainPID')} -> {after.get('MainPID') if after else '?'}, NRestarts "
-              f"{before.get('NRestarts')} -> {after.get('NRestarts') if after else '?'}, tracking again")
+    detail = (
+        f"MainPID {before.get('MainPID')} -> {after.get('MainPID') if after else '?'}, NRestarts "
+        f"{before.get('NRestarts')} -> {after.get('NRestarts') if after else '?'}, tracking again"
+    )
     return not problems, "; ".join(problems) or detail
 
 
 def judge_watchdog(ev: Evidence, step: dict) -> tuple[bool, str]:
-    return _judge_restart(ev, step, [
-        ("watchdog timeout", r"Watchdog timeout"),
-        ("SIGABRT to the hung process", r"Killing process {pid} .*with signal SIGABRT"),
-        ("Python's 'Fatal Python error: Aborted'", r"Fatal Python error: Aborted"),
-        ("traceback of the controller's loop", r'File "/opt/duav/lib/python3[.\d]*/site-packages/firmware_py/'),
-        ("exit on signal 6/ABRT", r"Main process exited, code=(dumped|killed), status=6/ABRT"),
-    ])
+    return _judge_restart(
+        ev,
+        step,
+        [
+            ("watchdog timeout", r"Watchdog timeout"),
+            ("SIGABRT to the hung process", r"Killing process {pid} .*with signal SIGABRT"),
+            ("Python's 'Fatal Python error: Aborted'", r"Fatal Python error: Aborted"),
+            ("traceback of the controller's loop", r'File "/opt/duav/lib/python3[.\d]*/site-packages/firmware_py/'),
+            ("exit on signal 6/ABRT", r"Main process exited, code=(dumped|killed), status=6/ABRT"),
+        ],
+    )
 
 
 def judge_kill(ev: Evidence, step: dict) -> tuple[bool, str]:
@@ -556,7 +627,8 @@ def judge_stop(ev: Evidence, step: dict) -> tuple[bool, str]:
         problems.append("the rudders were neutral before the stop too: the capture shows no tracking")
     return not problems, "; ".join(problems) or (
         f"Result=success; on can0 the last RUDDER_CMD neutral, then CTRL_STATUS ({len(rudders)} RUDDER_CMD "
-        "in the stop's window)")
+        "in the stop's window)"
+    )
 
 
 def judge_broken_config(ev: Evidence, step: dict) -> tuple[bool, str]:
@@ -574,12 +646,20 @@ def judge_broken_config(ev: Evidence, step: dict) -> tuple[bool, str]:
     if not _find(messages, r"Start request repeated too quickly"):
         problems.append("no 'Start request repeated too quickly' (the start limit) in the journal")
     return not problems, "; ".join(problems) or (
-        f"{len(exits)} starts, each exit 2 with {BROKEN_CONFIG_ERROR!r} ({len(errors)}x), then {_state(after)}")
+        f"{len(exits)} starts, each exit 2 with {BROKEN_CONFIG_ERROR!r} ({len(errors)}x), then {_state(after)}"
+    )
 
 
-JUDGES = {"install": judge_install, "enable": judge_enable, "starts-on-can0": judge_starts_on_can0,
-          "ready": judge_ready, "watchdog": judge_watchdog, "kill": judge_kill, "stop": judge_stop,
-          "broken-config": judge_broken_config}
+JUDGES = {
+    "install": judge_install,
+    "enable": judge_enable,
+    "starts-on-can0": judge_starts_on_can0,
+    "ready": judge_ready,
+    "watchdog": judge_watchdog,
+    "kill": judge_kill,
+    "stop": judge_stop,
+    "broken-config": judge_broken_config,
+}
 
 
 def judge(ev: Evidence, why_missing: str = "the guest did not get there") -> list[Verdict]:
@@ -597,8 +677,9 @@ def judge(ev: Evidence, why_missing: str = "the guest did not get there") -> lis
 # --------------------------------------------------------------------------- the phase
 
 
-def run_phase(unit: Path, timeout_s: float, out: Path, keep: bool = False,
-              python: str = SYSTEM_PYTHON) -> tuple[list[Verdict], dict]:
+def run_phase(
+    unit: Path, timeout_s: float, out: Path, keep: bool = False, python: str = SYSTEM_PYTHON
+) -> tuple[list[Verdict], dict]:
     """Prepare, boot, judge; the verdicts and the figures (prepare_s, boot_s, vm_s)."""
     figures: dict[str, float] = {}
     tools = ensure_vm_tooling()
@@ -620,9 +701,13 @@ def run_phase(unit: Path, timeout_s: float, out: Path, keep: bool = False,
         for f in [scratch / "console.log", *(results.iterdir() if results.is_dir() else [])]:
             if f.is_file():
                 shutil.copyfile(f, out / f.name)
-        why = ("the VM never started the test (see console.log)" if result.boot_s is None else
-               "the guest stopped before this step (see console.log)" if (results / "done").exists() is False
-               else "the guest did not get there")
+        why = (
+            "the VM never started the test (see console.log)"
+            if result.boot_s is None
+            else "the guest stopped before this step (see console.log)"
+            if (results / "done").exists() is False
+            else "the guest did not get there"
+        )
         verdicts = judge(Evidence(out), why)
     finally:
         if keep:
@@ -635,23 +720,31 @@ def run_phase(unit: Path, timeout_s: float, out: Path, keep: bool = False,
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python3 -m testbed.systemd_runner", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python3 -m testbed.systemd_runner",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--unit", type=Path, default=UNIT_FILE, help=f"the unit under test (default: {UNIT_FILE})")
     parser.add_argument("--timeout", type=float, default=1500.0, help="limit of the VM run [s] (default 1500)")
     parser.add_argument("--out", type=Path, default=OUT, help=f"where the evidence goes (default {OUT})")
     parser.add_argument("--keep", action="store_true", help="keep the phase's directory (debugging)")
-    parser.add_argument("--venv-python", default=SYSTEM_PYTHON, metavar="PYTHON",
-                        help=f"make the venv from PYTHON instead of {SYSTEM_PYTHON} (one under a home directory shows "
-                        "the 203/EXEC pitfall: install and ready fail)")
+    parser.add_argument(
+        "--venv-python",
+        default=SYSTEM_PYTHON,
+        metavar="PYTHON",
+        help=f"make the venv from PYTHON instead of {SYSTEM_PYTHON} (one under a home directory shows "
+        "the 203/EXEC pitfall: install and ready fail)",
+    )
     args = parser.parse_args(argv)
     t0 = time.monotonic()
     if not args.unit.is_file():
         say(f"error: {args.unit}: no such unit file")
         return RUNNER_FAILURE
     try:
-        verdicts, figures = run_phase(args.unit.resolve(), args.timeout, args.out.resolve(), args.keep,
-                                      args.venv_python)
+        verdicts, figures = run_phase(
+            args.unit.resolve(), args.timeout, args.out.resolve(), args.keep, args.venv_python
+        )
     except RunnerError as exc:
         say(f"error: {exc}")
         return RUNNER_FAILURE
@@ -659,9 +752,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[systemd] {v.line()}", flush=True)
     passed = sum(v.ok for v in verdicts)
     boot_s = figures.get("boot_s")
-    print(f"[systemd] unit {args.unit}; prepare {figures.get('prepare_s', 0):.0f} s, VM boot to the test "
-          f"{'-' if boot_s is None else f'{boot_s:.0f}'} s, VM total {figures.get('vm_s', 0):.0f} s; "
-          f"evidence in {args.out}")
+    print(
+        f"[systemd] unit {args.unit}; prepare {figures.get('prepare_s', 0):.0f} s, VM boot to the test "
+        f"{'-' if boot_s is None else f'{boot_s:.0f}'} s, VM total {figures.get('vm_s', 0):.0f} s; "
+        f"evidence in {args.out}"
+    )
     print(f"{passed} passed, {len(verdicts) - passed} failed in {time.monotonic() - t0:.1f}s", flush=True)
     return 0 if passed == len(verdicts) else 1
 

@@ -215,9 +215,7 @@ def _version_key(text: str) -> tuple[tuple[int, int | str], ...]:
     return tuple((1, int(p)) if p.isdigit() else (0, p) for p in parts)
 
 
-def find_kernel(
-    boot_dir: Path = Path("/boot"), modules_dir: Path | None = Path("/lib/modules")
-) -> Path | None:
+def find_kernel(boot_dir: Path = Path("/boot"), modules_dir: Path | None = Path("/lib/modules")) -> Path | None:
     """Return the newest ``vmlinuz-<ver>`` in ``boot_dir`` (preferring ones with modules installed).
 
     ``modules_dir=None`` disables the preference (any vmlinuz counts).  Returns None if none.
@@ -325,9 +323,15 @@ def find_uml(modules_root: Path = UML_MODULES_ROOT) -> UmlTooling | None:
 
 def ensure_uml_tooling() -> UmlTooling:
     """Install ``UML_APT_PACKAGES`` if missing (apt) and return the UML paths; quick when all is there."""
-    missing = [pkg for pkg, present in zip(UML_APT_PACKAGES, (
-        find_uml() is not None, _busybox_present(), bool(shutil.which("cansend") and shutil.which("candump"))),
-        strict=True) if not present]
+    missing = [
+        pkg
+        for pkg, present in zip(
+            UML_APT_PACKAGES,
+            (find_uml() is not None, _busybox_present(), bool(shutil.which("cansend") and shutil.which("candump"))),
+            strict=True,
+        )
+        if not present
+    ]
     if missing:
         _apt_install(missing)
     tools = find_uml()
@@ -345,8 +349,9 @@ def _prepend_path(first: str, path: str) -> str:
     return os.pathsep.join([first, *rest])
 
 
-def guest_env(env: Mapping[str, str] | None = None, host: Mapping[str, str] | None = None,
-              where: str = "qemu") -> dict[str, str]:
+def guest_env(
+    env: Mapping[str, str] | None = None, host: Mapping[str, str] | None = None, where: str = "qemu"
+) -> dict[str, str]:
     """Environment exported in the guest: host PATH (interpreter bin first), HOME, PYTHONPATH, env.
 
     ``host`` defaults to ``os.environ``.  Also sets ``PYTHONUNBUFFERED=1`` (guest stdout is a
@@ -379,11 +384,13 @@ def _vcan_links_setup(channels: Sequence[str] = (CHANNEL, SECOND_CHANNEL)) -> st
     """Shell text creating ``channels``, up, with txqueuelen TXQUEUELEN (the driver is loaded already)."""
     return " && ".join(
         f"ip link add dev {ch} type vcan && ip link set up {ch} && ip link set {ch} txqueuelen {TXQUEUELEN}"
-        for ch in channels)
+        for ch in channels
+    )
 
 
-def _script_body(cmd: Sequence[str] | str, *, cwd: Path, env: Mapping[str, str], rc_file: Path,
-                 setup: str) -> list[str]:
+def _script_body(
+    cmd: Sequence[str] | str, *, cwd: Path, env: Mapping[str, str], rc_file: Path, setup: str
+) -> list[str]:
     """The guest script's lines shared by both guests: vcan setup, cd, export env, run, record rc in ``$rc``."""
     bad = [k for k in env if not _ENV_KEY.fullmatch(k)]
     if bad:
@@ -408,9 +415,7 @@ def _script_body(cmd: Sequence[str] | str, *, cwd: Path, env: Mapping[str, str],
     ]
 
 
-def build_guest_script(
-    cmd: Sequence[str] | str, *, cwd: Path, env: Mapping[str, str], rc_file: Path
-) -> str:
+def build_guest_script(cmd: Sequence[str] | str, *, cwd: Path, env: Mapping[str, str], rc_file: Path) -> str:
     """Return the /bin/sh script run in the qemu guest: set up vcan0 and vcan1, cd, export env, run, record rc.
 
     The command runs in a subshell with stdin from /dev/null, so ``exit N`` in a string command
@@ -434,8 +439,7 @@ def build_uml_init(
     through ``rc_file``, a host file.
     """
     insmod = " && ".join(f"insmod {shlex.quote(str(m))}" for m in modules)
-    body = _script_body(cmd, cwd=cwd, env=env, rc_file=rc_file,
-                        setup=f"{insmod} && {_vcan_links_setup(UML_CHANNELS)}")
+    body = _script_body(cmd, cwd=cwd, env=env, rc_file=rc_file, setup=f"{insmod} && {_vcan_links_setup(UML_CHANNELS)}")
     prologue = [
         "#!/bin/sh",
         "export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
@@ -458,9 +462,21 @@ def build_uml_argv(tools: UmlTooling, init: Path, scratch: Path) -> list[str]:
     Console 0 is the host's stdout, console 1 its stderr, no other terminals; the kernel's own messages stay
     off the console below errors (``loglevel=3``); UML's control files go to ``scratch``.
     """
-    return [str(tools.kernel), f"mem={UML_MEMORY}", "rootfstype=hostfs", "rootflags=/", "rw", "loglevel=3",
-            f"uml_dir={scratch}", "umid=duav-vcan", "con=null", "con0=null,fd:1", "con1=null,fd:2",
-            "ssl=null", f"init={init}"]
+    return [
+        str(tools.kernel),
+        f"mem={UML_MEMORY}",
+        "rootfstype=hostfs",
+        "rootflags=/",
+        "rw",
+        "loglevel=3",
+        f"uml_dir={scratch}",
+        "umid=duav-vcan",
+        "con=null",
+        "con0=null,fd:1",
+        "con1=null,fd:2",
+        "ssl=null",
+        f"init={init}",
+    ]
 
 
 def _dedupe_dirs(dirs: Sequence[Path]) -> list[Path]:
@@ -490,8 +506,7 @@ def build_vng_argv(vng: Path, kernel: Path, script: Path, rwdirs: Sequence[Path]
 # --------------------------------------------------------------------------- process plumbing
 
 
-def _pump(src: IO[bytes], dst: IO[bytes], on_marker: threading.Event | None,
-          held: list[bytes] | None = None) -> None:
+def _pump(src: IO[bytes], dst: IO[bytes], on_marker: threading.Event | None, held: list[bytes] | None = None) -> None:
     """Copy ``src`` to ``dst`` chunk by chunk (live); swallow the guest-up marker line if asked.
 
     Until the marker is seen, only complete lines are forwarded (so the marker can be matched), or kept in
@@ -574,9 +589,7 @@ def _run_native(cmd: Sequence[str] | str, cwd: Path, timeout_s: float, env: Mapp
     """Run ``cmd`` on the host (vcan0 is up); return its exit code."""
     full_env = {**os.environ, **env, "DUAV_VCAN_WHERE": "native"}
     _log(f"vcan0 is native, real time at {REALTIME_RATE_HZ['native']:g} Hz; running in {cwd}")
-    proc = subprocess.Popen(
-        cmd, cwd=cwd, env=full_env, shell=isinstance(cmd, str), start_new_session=True
-    )
+    proc = subprocess.Popen(cmd, cwd=cwd, env=full_env, shell=isinstance(cmd, str), start_new_session=True)
     return _wait(proc, timeout_s, "command")
 
 
@@ -588,8 +601,15 @@ def _read_rc(rc_file: Path) -> int | None:
         return None
 
 
-def _boot_guest(argv: list[str], cwd: Path, timeout_s: float, env: Mapping[str, str], kind: str,
-                boot_timeout_s: float | None = None, hold_boot_output: bool = False) -> tuple[int, bool]:
+def _boot_guest(
+    argv: list[str],
+    cwd: Path,
+    timeout_s: float,
+    env: Mapping[str, str],
+    kind: str,
+    boot_timeout_s: float | None = None,
+    hold_boot_output: bool = False,
+) -> tuple[int, bool]:
     """Run a guest's host process with its output forwarded live; report the boot time.
 
     ``hold_boot_output``: the host process's stderr before the guest's script starts is shown only if the script
@@ -600,8 +620,13 @@ def _boot_guest(argv: list[str], cwd: Path, timeout_s: float, env: Mapping[str, 
     _log(f"booting the {kind} guest…")
     t0 = time.monotonic()
     proc = subprocess.Popen(
-        argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE, start_new_session=True,
+        argv,
+        cwd=cwd,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
     )
     up = threading.Event()
     held: list[bytes] | None = [] if hold_boot_output else None
@@ -622,8 +647,9 @@ def _boot_guest(argv: list[str], cwd: Path, timeout_s: float, env: Mapping[str, 
         _log(f"the {kind} guest finished after {time.monotonic() - t0:.1f} s")
 
 
-def _report_boot(up: threading.Event, t0: float, proc: subprocess.Popen[bytes], kind: str,
-                 boot_timeout_s: float | None) -> None:
+def _report_boot(
+    up: threading.Event, t0: float, proc: subprocess.Popen[bytes], kind: str, boot_timeout_s: float | None
+) -> None:
     """Log the boot time once the guest script signals it is up; kill a guest not up within ``boot_timeout_s``."""
     while not up.wait(0.2):
         if proc.poll() is not None:
@@ -632,15 +658,21 @@ def _report_boot(up: threading.Event, t0: float, proc: subprocess.Popen[bytes], 
             _log(f"the {kind} guest did not reach its script within {boot_timeout_s:.0f} s: killing it")
             _kill_group(proc)
             return
-    _log(f"{kind} guest booted in {time.monotonic() - t0:.1f} s, real time at {REALTIME_RATE_HZ[kind]:g} Hz; "
-         "running the command in the guest")
+    _log(
+        f"{kind} guest booted in {time.monotonic() - t0:.1f} s, real time at {REALTIME_RATE_HZ[kind]:g} Hz; "
+        "running the command in the guest"
+    )
 
 
 def _precompile(cwd: Path) -> None:
     """Byte-compile the checkout's Python files on the host (a second) so that no process in the guest compiles
     them under emulation (tens of seconds there); the site-packages were compiled when pip installed them."""
-    res = subprocess.run([sys.executable, "-m", "compileall", "-q", "-x", r"(^|/)(\.git|out|build)/", str(cwd)],
-                         capture_output=True, text=True, check=False)
+    res = subprocess.run(
+        [sys.executable, "-m", "compileall", "-q", "-x", r"(^|/)(\.git|out|build)/", str(cwd)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     if res.returncode != 0:
         _log(f"byte-compiling {cwd} failed (the guest compiles instead): {res.stdout.strip()[-300:]}")
 
@@ -684,11 +716,19 @@ def _run_uml(cmd: Sequence[str] | str, cwd: Path, timeout_s: float, env: Mapping
     with tempfile.TemporaryDirectory(prefix="duav-uml-", dir=VM_SCRATCH_ROOT) as tmp:
         scratch = Path(tmp)
         rc_file, init = scratch / "rc", scratch / "init.sh"
-        init.write_text(build_uml_init(cmd, cwd=cwd, env=guest_env(env, where="uml"), rc_file=rc_file,
-                                       modules=tools.modules))
+        init.write_text(
+            build_uml_init(cmd, cwd=cwd, env=guest_env(env, where="uml"), rc_file=rc_file, modules=tools.modules)
+        )
         init.chmod(0o755)
-        uml_rc, up = _boot_guest(build_uml_argv(tools, init, scratch), cwd, timeout_s, dict(os.environ), "uml",
-                                 boot_timeout_s=UML_BOOT_TIMEOUT_S, hold_boot_output=True)
+        uml_rc, up = _boot_guest(
+            build_uml_argv(tools, init, scratch),
+            cwd,
+            timeout_s,
+            dict(os.environ),
+            "uml",
+            boot_timeout_s=UML_BOOT_TIMEOUT_S,
+            hold_boot_output=True,
+        )
         rc = _read_rc(rc_file)
     if rc is None and not up:
         raise GuestDidNotBoot(f"the uml guest did not boot (linux.uml exit code {uml_rc})")
@@ -748,12 +788,15 @@ def check_report() -> tuple[bool, list[str]]:
     if probe.state in ("up", "creatable"):
         return True, [*lines, "vcan0 would come from: native"]
     uml = find_uml()
-    lines.append(f"uml: {uml.kernel} with {uml.modules[0].parents[2]}" if uml is not None
-                 else "uml: MISSING (apt-get install user-mode-linux)")
+    lines.append(
+        f"uml: {uml.kernel} with {uml.modules[0].parents[2]}"
+        if uml is not None
+        else "uml: MISSING (apt-get install user-mode-linux)"
+    )
     missing, vng, kernel = missing_apt_packages(), find_vng(), find_kernel()
     lines += [
-        "vcan0 would come from: " + ("uml (User-mode Linux), qemu where it does not boot" if uml is not None
-                                     else "qemu (virtme-ng, TCG)"),
+        "vcan0 would come from: "
+        + ("uml (User-mode Linux), qemu where it does not boot" if uml is not None else "qemu (virtme-ng, TCG)"),
         f"vng: {vng or 'MISSING (pip install virtme-ng)'}",
         f"kernel: {kernel or 'MISSING (apt-get install linux-image-amd64)'}",
         f"missing apt packages of the qemu fallback: {', '.join(missing) or 'none'}",
@@ -800,12 +843,22 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--force-vm", action="store_true", help="use a guest even if vcan is native")
-    parser.add_argument("--guest", choices=("auto", *GUESTS), default="auto",
-                        help="where vcan0 comes from: auto (native, else uml, else qemu; default), or this guest")
-    parser.add_argument("--timeout", type=float, default=1800.0, metavar="S",
-                        help="overall timeout in seconds, boot included (default 1800)")
-    parser.add_argument("--check", action="store_true",
-                        help="only report where vcan0 would come from and whether tooling is present")
+    parser.add_argument(
+        "--guest",
+        choices=("auto", *GUESTS),
+        default="auto",
+        help="where vcan0 comes from: auto (native, else uml, else qemu; default), or this guest",
+    )
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=1800.0,
+        metavar="S",
+        help="overall timeout in seconds, boot included (default 1800)",
+    )
+    parser.add_argument(
+        "--check", action="store_true", help="only report where vcan0 would come from and whether tooling is present"
+    )
     parser.add_argument("--install", action="store_true", help="only install the VM tooling")
     parser.add_argument("cmd", nargs=argparse.REMAINDER, help="-- CMD ARGS...")
     args = parser.parse_args(argv)
@@ -835,8 +888,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"vng: {tools.vng}\nkernel: {tools.kernel}")
         return 0
     try:
-        return run_with_vcan(args.cmd, cwd=Path.cwd(), timeout_s=args.timeout, force_vm=args.force_vm,
-                             guest=args.guest)
+        return run_with_vcan(args.cmd, cwd=Path.cwd(), timeout_s=args.timeout, force_vm=args.force_vm, guest=args.guest)
     except KeyboardInterrupt:
         _log("interrupted (VM/command killed)")
         return 130

@@ -68,10 +68,12 @@ class BuildRule:
 BUILD_RULES: dict[str, BuildRule] = {
     "autosar-e2e": BuildRule(
         needed_by="firmware_py/wire/codec.py: the AUTOSAR E2E profile 2 (CRC and counter) of every frame",
-        builds_with="C extension, scikit-build-core + CMake from the registry, gcc, libc6-dev, python3-dev"),
+        builds_with="C extension, scikit-build-core + CMake from the registry, gcc, libc6-dev, python3-dev",
+    ),
     "hdrhistogram": BuildRule(
         needed_by="firmware_py/node.py: the fixed-rate task's lateness and tick-time histograms (--json, stats)",
-        builds_with="C extension pyhdrh, setuptools + pbr from the registry, gcc, libc6-dev, python3-dev"),
+        builds_with="C extension pyhdrh, setuptools + pbr from the registry, gcc, libc6-dev, python3-dev",
+    ),
 }
 
 
@@ -80,6 +82,7 @@ def say(text: str) -> None:
 
 
 # --- the functional core: the run-time closure and its arm64 routes (no network, no subprocess) -------------------
+
 
 def read_pins(text: str) -> dict[str, str]:
     """``constraints.txt``'s ``name==version`` lines as ``{canonical name: version}``."""
@@ -105,9 +108,16 @@ def project_dependencies(pyproject_text: str) -> list[str]:
 def linux_environment(machine: str) -> dict[str, str]:
     """The marker environment of the board: Linux, CPython 3.11, ``machine`` (``aarch64``, ``x86_64``)."""
     env = dict(default_environment())
-    env.update(sys_platform="linux", platform_system="Linux", os_name="posix", platform_machine=machine,
-               implementation_name="cpython", platform_python_implementation="CPython",
-               python_version=PYTHON_VERSION, python_full_version=f"{PYTHON_VERSION}.2")
+    env.update(
+        sys_platform="linux",
+        platform_system="Linux",
+        os_name="posix",
+        platform_machine=machine,
+        implementation_name="cpython",
+        platform_python_implementation="CPython",
+        python_version=PYTHON_VERSION,
+        python_full_version=f"{PYTHON_VERSION}.2",
+    )
     return env
 
 
@@ -134,8 +144,13 @@ class Closure:
     problems: list[str]
 
 
-def runtime_closure(roots: list[str], pins: dict[str, str], requires: Callable[[str], list[str] | None],
-                    fallback_version: Callable[[str], str | None], machine: str = "aarch64") -> Closure:
+def runtime_closure(
+    roots: list[str],
+    pins: dict[str, str],
+    requires: Callable[[str], list[str] | None],
+    fallback_version: Callable[[str], str | None],
+    machine: str = "aarch64",
+) -> Closure:
     """Every package ``roots`` need on Linux ``machine``, each at its pin (``fallback_version`` where
     constraints.txt has none: the lock leaves out setuptools, which hdrhistogram requires at run time, so the
     table of arm64 wheels pins it for the wheelhouse).
@@ -160,8 +175,10 @@ def runtime_closure(roots: list[str], pins: dict[str, str], requires: Callable[[
         versions[name] = version
         deps = requires(name)
         if deps is None:
-            problems.append(f"{name} (required by {by}): not installed, its requirements are unknown "
-                            "(pip install -c constraints.txt -e . first)")
+            problems.append(
+                f"{name} (required by {by}): not installed, its requirements are unknown "
+                "(pip install -c constraints.txt -e . first)"
+            )
             continue
         todo += [(Requirement(d), name) for d in deps]
     return Closure(dict(sorted(versions.items())), problems)
@@ -175,9 +192,11 @@ def route_problems(versions: dict[str, str], table: dict[str, str], rules: dict[
         if name in rules or table.get(name) == version:
             continue
         known = f" (the table has {table[name]})" if name in table else ""
-        problems.append(f"{name}=={version}: no arm64 wheel known{known} and no build rule; run python3 -m "
-                        "testbed wheelhouse --arch arm64 DIR --write-table to check the registry, or add a "
-                        "BuildRule to testbed/wheelhouse.py (or keep it out of the controller's dependencies)")
+        problems.append(
+            f"{name}=={version}: no arm64 wheel known{known} and no build rule; run python3 -m "
+            "testbed wheelhouse --arch arm64 DIR --write-table to check the registry, or add a "
+            "BuildRule to testbed/wheelhouse.py (or keep it out of the controller's dependencies)"
+        )
     return problems
 
 
@@ -185,15 +204,23 @@ def current_closure(machine: str = "aarch64") -> Closure:
     """The closure of this checkout: pyproject.toml, constraints.txt (the table's version where it has no pin),
     and the installed packages' metadata."""
     table = read_table(TABLE.read_text())
-    return runtime_closure(project_dependencies(PYPROJECT.read_text()), read_pins(CONSTRAINTS.read_text()),
-                           installed_requires, table.get, machine)
+    return runtime_closure(
+        project_dependencies(PYPROJECT.read_text()),
+        read_pins(CONSTRAINTS.read_text()),
+        installed_requires,
+        table.get,
+        machine,
+    )
 
 
 def platform_tags(machine: str) -> list[str]:
     """The ``--platform`` tags Debian 12 on ``machine`` installs: manylinux up to glibc 2.36, and linux_<machine>
     (what a build in the emulated root is tagged)."""
-    return ([f"manylinux2014_{machine}"] + [f"manylinux_2_{m}_{machine}" for m in range(17, GLIBC_MINOR + 1)]
-            + [f"linux_{machine}"])
+    return (
+        [f"manylinux2014_{machine}"]
+        + [f"manylinux_2_{m}_{machine}" for m in range(17, GLIBC_MINOR + 1)]
+        + [f"linux_{machine}"]
+    )
 
 
 def wheel_fits(filename: str, machine: str) -> bool:
@@ -230,6 +257,7 @@ def size_text(n_bytes: int) -> str:
 
 # --- the imperative shell: roots, chroot, pip --------------------------------------------------------------------
 
+
 def run(argv: list[str], **kw) -> subprocess.CompletedProcess:
     return subprocess.run(argv, check=True, **kw)
 
@@ -244,8 +272,9 @@ def ensure_binfmt() -> None:
         say("update-binfmts --enable qemu-aarch64")
         run(["update-binfmts", "--enable", "qemu-aarch64"])
     if not (fs / "qemu-aarch64").exists():
-        raise SystemExit("qemu-aarch64 is not registered with binfmt_misc: apt-get install qemu-user-static "
-                         "binfmt-support")
+        raise SystemExit(
+            "qemu-aarch64 is not registered with binfmt_misc: apt-get install qemu-user-static binfmt-support"
+        )
 
 
 def ensure_root(root: Path, packages: tuple[str, ...], debian_arch: str) -> float:
@@ -263,8 +292,18 @@ def ensure_root(root: Path, packages: tuple[str, ...], debian_arch: str) -> floa
     root.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     say(f"debootstrap {SUITE} {debian_arch} into {root} with {','.join(packages)} (minutes under emulation)")
-    run(["debootstrap", f"--arch={debian_arch}", "--foreign", "--variant=minbase", f"--include={','.join(packages)}",
-         SUITE, str(root), MIRROR])
+    run(
+        [
+            "debootstrap",
+            f"--arch={debian_arch}",
+            "--foreign",
+            "--variant=minbase",
+            f"--include={','.join(packages)}",
+            SUITE,
+            str(root),
+            MIRROR,
+        ]
+    )
     run(["chroot", str(root), "/debootstrap/debootstrap", "--second-stage"])
     marker.write_text(f"{SUITE} {debian_arch}: {' '.join(packages)}\n")
     took = time.monotonic() - t0
@@ -291,8 +330,16 @@ def mounted(root: Path) -> Iterator[None]:
 
 
 #: the host's proxy settings, passed into a root's pip unchanged
-PASSED_ENV = ("HTTP_PROXY", "HTTPS_PROXY", "NO_PROXY", "http_proxy", "https_proxy", "no_proxy", "PIP_INDEX_URL",
-              "PIP_DEFAULT_TIMEOUT")
+PASSED_ENV = (
+    "HTTP_PROXY",
+    "HTTPS_PROXY",
+    "NO_PROXY",
+    "http_proxy",
+    "https_proxy",
+    "no_proxy",
+    "PIP_INDEX_URL",
+    "PIP_DEFAULT_TIMEOUT",
+)
 ROOT_CA = "/etc/ssl/duav-host-ca.crt"
 
 
@@ -307,8 +354,12 @@ def host_ca_bundle() -> Path | None:
 
 def chroot(root: Path, script: str, **kw) -> subprocess.CompletedProcess:
     """``sh -ec script`` inside ``root``, with the host's proxy settings and CA bundle for pip."""
-    env = {"PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin", "HOME": "/root", "LANG": "C.UTF-8",
-           **{k: os.environ[k] for k in PASSED_ENV if k in os.environ}}
+    env = {
+        "PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
+        "HOME": "/root",
+        "LANG": "C.UTF-8",
+        **{k: os.environ[k] for k in PASSED_ENV if k in os.environ},
+    }
     if (bundle := host_ca_bundle()) is not None:
         shutil.copyfile(bundle, root / ROOT_CA.lstrip("/"))
         env["PIP_CERT"] = ROOT_CA
@@ -317,9 +368,24 @@ def chroot(root: Path, script: str, **kw) -> subprocess.CompletedProcess:
 
 def pip_download(name: str, version: str, machine: str, dest: Path) -> bool:
     """One wheel of ``name==version`` for CPython 3.11 on Linux ``machine`` from the registry, into ``dest``."""
-    argv = [sys.executable, "-m", "pip", "download", "-q", "--disable-pip-version-check", "--no-deps",
-            "--only-binary=:all:", "--python-version", PYTHON_VERSION, "--implementation", "cp",
-            *[a for tag in platform_tags(machine) for a in ("--platform", tag)], "-d", str(dest), f"{name}=={version}"]
+    argv = [
+        sys.executable,
+        "-m",
+        "pip",
+        "download",
+        "-q",
+        "--disable-pip-version-check",
+        "--no-deps",
+        "--only-binary=:all:",
+        "--python-version",
+        PYTHON_VERSION,
+        "--implementation",
+        "cp",
+        *[a for tag in platform_tags(machine) for a in ("--platform", tag)],
+        "-d",
+        str(dest),
+        f"{name}=={version}",
+    ]
     return subprocess.run(argv, capture_output=True, text=True, env=pip_env()).returncode == 0
 
 
@@ -330,9 +396,11 @@ def build_in_root(root: Path, name: str, version: str, dest: Path) -> Path:
     out = root / "tmp" / "duav-wheels"
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
-    script = ("test -x /opt/build/bin/pip || python3 -m venv /opt/build\n"
-              "/opt/build/bin/pip wheel --disable-pip-version-check --no-cache-dir --no-deps --use-pep517 "
-              f"--no-binary {name} -w /tmp/duav-wheels '{name}=={version}'")
+    script = (
+        "test -x /opt/build/bin/pip || python3 -m venv /opt/build\n"
+        "/opt/build/bin/pip wheel --disable-pip-version-check --no-cache-dir --no-deps --use-pep517 "
+        f"--no-binary {name} -w /tmp/duav-wheels '{name}=={version}'"
+    )
     say(f"building {name}=={version} from its sdist in {root} (emulated: minutes; pip's output follows)")
     with mounted(root):
         result = chroot(root, script, stdout=sys.stderr)  # pip's progress is the run's progress
@@ -349,8 +417,23 @@ def build_in_root(root: Path, name: str, version: str, dest: Path) -> Path:
 def build_on_host(name: str, version: str, dest: Path) -> Path:
     """``pip wheel`` here (x86_64: this machine is the architecture)."""
     with tempfile.TemporaryDirectory() as tmp:
-        run([sys.executable, "-m", "pip", "wheel", "-q", "--disable-pip-version-check", "--no-deps", "--no-binary",
-             name, "-w", tmp, f"{name}=={version}"], env=pip_env())
+        run(
+            [
+                sys.executable,
+                "-m",
+                "pip",
+                "wheel",
+                "-q",
+                "--disable-pip-version-check",
+                "--no-deps",
+                "--no-binary",
+                name,
+                "-w",
+                tmp,
+                f"{name}=={version}",
+            ],
+            env=pip_env(),
+        )
         (built,) = Path(tmp).glob("*.whl")
         target = dest / built.name
         shutil.move(built, target)
@@ -362,8 +445,21 @@ def build_duav(dest: Path) -> Path:
     for old in dest.glob("duav-*.whl"):
         old.unlink()
     with tempfile.TemporaryDirectory() as tmp:
-        run([sys.executable, "-m", "pip", "wheel", "-q", "--disable-pip-version-check", "--no-deps", "-w", tmp,
-             str(ROOT)], env=pip_env())
+        run(
+            [
+                sys.executable,
+                "-m",
+                "pip",
+                "wheel",
+                "-q",
+                "--disable-pip-version-check",
+                "--no-deps",
+                "-w",
+                tmp,
+                str(ROOT),
+            ],
+            env=pip_env(),
+        )
         (built,) = Path(tmp).glob("duav-*.whl")
         target = dest / built.name
         shutil.move(built, target)
@@ -373,10 +469,26 @@ def build_duav(dest: Path) -> Path:
 def check_complete(dest: Path, machine: str) -> None:
     """The wheelhouse resolves duav offline: pip's resolver, ``--no-index --find-links DIR``, for the board."""
     with tempfile.TemporaryDirectory() as tmp:
-        argv = [sys.executable, "-m", "pip", "download", "-q", "--disable-pip-version-check", "--no-index",
-                "--find-links", str(dest), "--only-binary=:all:", "--python-version", PYTHON_VERSION,
-                "--implementation", "cp", *[a for t in platform_tags(machine) for a in ("--platform", t)],
-                "-d", tmp, "duav"]
+        argv = [
+            sys.executable,
+            "-m",
+            "pip",
+            "download",
+            "-q",
+            "--disable-pip-version-check",
+            "--no-index",
+            "--find-links",
+            str(dest),
+            "--only-binary=:all:",
+            "--python-version",
+            PYTHON_VERSION,
+            "--implementation",
+            "cp",
+            *[a for t in platform_tags(machine) for a in ("--platform", t)],
+            "-d",
+            tmp,
+            "duav",
+        ]
         result = subprocess.run(argv, capture_output=True, text=True, env=pip_env())
     if result.returncode != 0:
         raise SystemExit(f"the wheelhouse does not resolve duav offline:\n{result.stdout}{result.stderr}")
@@ -384,12 +496,14 @@ def check_complete(dest: Path, machine: str) -> None:
 
 
 def write_table(found: dict[str, str]) -> None:
-    header = ["# The controller's run-time pins known to have a wheel for Linux arm64 (aarch64), CPython 3.11.",
-              "# Read by tests/unit/test_wheelhouse.py (offline); verified against the registry and rewritten by",
-              "#   python3 -m testbed wheelhouse --arch arm64 DIR --write-table",
-              "# A run-time dependency neither listed here at its pin nor under BUILD_RULES (testbed/wheelhouse.py)",
-              "# fails that test. A package constraints.txt does not pin (setuptools: the lock leaves it out) is",
-              "# pinned here."]
+    header = [
+        "# The controller's run-time pins known to have a wheel for Linux arm64 (aarch64), CPython 3.11.",
+        "# Read by tests/unit/test_wheelhouse.py (offline); verified against the registry and rewritten by",
+        "#   python3 -m testbed wheelhouse --arch arm64 DIR --write-table",
+        "# A run-time dependency neither listed here at its pin nor under BUILD_RULES (testbed/wheelhouse.py)",
+        "# fails that test. A package constraints.txt does not pin (setuptools: the lock leaves it out) is",
+        "# pinned here.",
+    ]
     TABLE.write_text("\n".join([*header, *(f"{n}=={v}" for n, v in sorted(found.items()))]) + "\n")
     say(f"wrote {TABLE.relative_to(ROOT)} ({len(found)} pins)")
 
@@ -405,10 +519,14 @@ def wheelhouse(args: argparse.Namespace) -> int:
         raise SystemExit("the run-time closure does not resolve:\n  " + "\n  ".join(closure.problems))
     installed_off = {n: v for n, v in closure.versions.items() if installed_version(n) not in (None, v)}
     if installed_off:
-        say(f"note: this venv has other versions installed than the pins of {sorted(installed_off)}; "
-            "their requirements are read from what is installed")
-    say(f"the controller's run-time closure on {machine}: {len(closure.versions)} packages, "
-        + ", ".join(f"{n}=={v}" for n, v in closure.versions.items()))
+        say(
+            f"note: this venv has other versions installed than the pins of {sorted(installed_off)}; "
+            "their requirements are read from what is installed"
+        )
+    say(
+        f"the controller's run-time closure on {machine}: {len(closure.versions)} packages, "
+        + ", ".join(f"{n}=={v}" for n, v in closure.versions.items())
+    )
     t_all = time.monotonic()
     t0 = time.monotonic()
     duav = build_duav(dest)
@@ -434,8 +552,10 @@ def wheelhouse(args: argparse.Namespace) -> int:
         if name in table and table[name] == version and machine == "aarch64":
             table_wrong.append(f"{name}=={version}")
         if name not in BUILD_RULES:
-            raise SystemExit(f"{name}=={version}: the registry has no wheel for CPython {PYTHON_VERSION} on "
-                             f"{machine}, and testbed/wheelhouse.py has no BuildRule for it")
+            raise SystemExit(
+                f"{name}=={version}: the registry has no wheel for CPython {PYTHON_VERSION} on "
+                f"{machine}, and testbed/wheelhouse.py has no BuildRule for it"
+            )
         if machine == "aarch64":
             ensure_binfmt()
             ensure_root(build_root, BUILD_ROOT_PACKAGES, debian_arch)
@@ -445,8 +565,10 @@ def wheelhouse(args: argparse.Namespace) -> int:
             built = build_on_host(name, version, dest)
         else:
             raise SystemExit(f"{name}=={version} must be built for {machine}: not from a {os.uname().machine} host")
-        say(f"built   {built.name} ({size_text(built.stat().st_size)}) in {time.monotonic() - t0:.1f} s "
-            f"({'emulated arm64 root' if machine == 'aarch64' else 'this machine'})")
+        say(
+            f"built   {built.name} ({size_text(built.stat().st_size)}) in {time.monotonic() - t0:.1f} s "
+            f"({'emulated arm64 root' if machine == 'aarch64' else 'this machine'})"
+        )
     check_complete(dest, machine)
     total = sum(p.stat().st_size for p in dest.glob("*.whl"))
     say(f"{dest}: {len(list(dest.glob('*.whl')))} wheels, {size_text(total)}, in {time.monotonic() - t_all:.0f} s")
@@ -506,8 +628,9 @@ def verify(args: argparse.Namespace, dest: Path, cache: Path) -> int:
         venv = Path(tmp) / "duav"
         for label, step in BOARD_STEPS:
             line = step.replace("/opt/duav", str(venv)).replace("python3 ", f"{python3} ", 1).format(dir=dest)
-            code = timed_step(label, lambda s=line: subprocess.run(["/bin/sh", "-ec", s], cwd=tmp,
-                                                                   env=_clean_env()).returncode)
+            code = timed_step(
+                label, lambda s=line: subprocess.run(["/bin/sh", "-ec", s], cwd=tmp, env=_clean_env()).returncode
+            )
             if code != 0:
                 return code
     return 0

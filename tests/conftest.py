@@ -32,9 +32,16 @@ def pytest_configure(config: pytest.Config) -> None:
     if not os.environ.get("DUAV_VCAN_WHERE") or forkserver.ENV_VAR in os.environ:
         return
     root = Path(__file__).resolve().parent.parent
-    handles = [forkserver.start_server(preload=forkserver.FIRMWARE_PRELOAD, cwd=root, wait_listening=False,
-                                       project_packages=forkserver.FIRMWARE_PACKAGES, wait_ready=False),
-               forkserver.start_server(cwd=root, wait_listening=False, wait_ready=False)]
+    handles = [
+        forkserver.start_server(
+            preload=forkserver.FIRMWARE_PRELOAD,
+            cwd=root,
+            wait_listening=False,
+            project_packages=forkserver.FIRMWARE_PACKAGES,
+            wait_ready=False,
+        ),
+        forkserver.start_server(cwd=root, wait_listening=False, wait_ready=False),
+    ]
     config.stash[_FORKSERVERS] = handles
     try:
         for handle in handles:
@@ -44,7 +51,8 @@ def pytest_configure(config: pytest.Config) -> None:
         return
     firmware, everything = handles
     os.environ[forkserver.ENV_VAR] = forkserver.route_value(
-        everything, {"-m firmware_py": firmware, "-m duav controller": firmware})
+        everything, {"-m firmware_py": firmware, "-m duav controller": firmware}
+    )
     from hil.orchestrate import LAUNCHER_ENV  # here, not at the top: only a vcan session pays its imports
 
     os.environ[LAUNCHER_ENV] = "testbed.forkserver:popen"  # duav hil starts its nodes through the servers too
@@ -83,4 +91,3 @@ def vcan_channels(vcan_channel: str) -> list[str]:
     has two vCPUs, and a lockstep pair keeps about one of them busy.
     """
     return [vcan_channel, *([] if bind_error(SECOND_CHANNEL) else [SECOND_CHANNEL])]
-

@@ -52,8 +52,9 @@ def run_duav(argv: list[str]) -> str:
     key = tuple(argv)
     if key not in _runs:
         t0 = time.monotonic()
-        done = subprocess.run([sys.executable, "-m", "duav", *argv], cwd=ROOT, capture_output=True, text=True,
-                              timeout=600)
+        done = subprocess.run(
+            [sys.executable, "-m", "duav", *argv], cwd=ROOT, capture_output=True, text=True, timeout=600
+        )
         if done.returncode != 0:
             raise RuntimeError(f"duav {' '.join(argv)} exited {done.returncode}: {done.stderr[-1500:]}")
         _runs[key] = done.stdout
@@ -71,8 +72,11 @@ def dig(doc: Any, path: str) -> Any:
 def rows_of(doc: Any, rows: str, where: str) -> list[tuple[str, Any]]:
     """(key, row) pairs: the items of the list at ``rows``, or the (name, value) pairs of the object there."""
     at = dig(doc, "" if rows == "*" else rows)
-    pairs = list(at.items()) if isinstance(at, dict) and rows else \
-        [(str(i), r) for i, r in enumerate(at if isinstance(at, list) else [at])]
+    pairs = (
+        list(at.items())
+        if isinstance(at, dict) and rows
+        else [(str(i), r) for i, r in enumerate(at if isinstance(at, list) else [at])]
+    )
     for cond in filter(None, where.split(",")):
         key, _, want = cond.partition("=")
         pairs = [(k, r) for k, r in pairs if str(dig(r, key.strip())) == want.strip()]
@@ -110,8 +114,9 @@ def table_node(headers: list[str], body: list[list[str]], literal: bool = False)
         r = nodes.row()
         for i, text in enumerate(cells):
             entry = nodes.entry()
-            entry += nodes.paragraph("", "", nodes.literal(text, text) if first_literal and i == 0
-                                     else nodes.Text(text))
+            entry += nodes.paragraph(
+                "", "", nodes.literal(text, text) if first_literal and i == 0 else nodes.Text(text)
+            )
             r += entry
         return r
 
@@ -126,9 +131,14 @@ def table_node(headers: list[str], body: list[list[str]], literal: bool = False)
 
 class DuavTable(SphinxDirective):
     has_content = True
-    option_spec: ClassVar[dict[str, Any]] = {"command": directives.unchanged, "stored": directives.unchanged,
-                                             "python": directives.unchanged, "rows": directives.unchanged,
-                                             "where": directives.unchanged, "plot": directives.unchanged}
+    option_spec: ClassVar[dict[str, Any]] = {
+        "command": directives.unchanged,
+        "stored": directives.unchanged,
+        "python": directives.unchanged,
+        "rows": directives.unchanged,
+        "where": directives.unchanged,
+        "plot": directives.unchanged,
+    }
 
     def run(self) -> list[nodes.Node]:
         stored = self.options.get("stored")
@@ -137,8 +147,9 @@ class DuavTable(SphinxDirective):
             names = [n.strip() for n in stored.split(",")]
             missing = [n for n in names if not (stored_figures.FIGURES / f"{n}.json").is_file()]
             if missing:
-                raise self.error(f"no stored run {', '.join(missing)}: python3 docs/_ext/stored_figures.py "
-                                 + " ".join(missing))
+                raise self.error(
+                    f"no stored run {', '.join(missing)}: python3 docs/_ext/stored_figures.py " + " ".join(missing)
+                )
             records = [stored_figures.load(n) for n in names]
             docs_ = []
             for name, record in zip(names, records, strict=True):
@@ -150,14 +161,14 @@ class DuavTable(SphinxDirective):
                 note += nodes.Text(f", run {record['date']} (duav {record['duav_version']}):")
                 out.append(note)
                 out.append(nodes.literal_block(record["command"], record["command"], language="sh"))
-            doc = docs_[0] if len(docs_) == 1 else \
-                [row for d in docs_ for row in (d if isinstance(d, list) else [d])]
+            doc = docs_[0] if len(docs_) == 1 else [row for d in docs_ for row in (d if isinstance(d, list) else [d])]
         elif "python" in self.options:  # a table the code owns: module:attribute, dataclasses as their fields
             module, _, attr = self.options["python"].partition(":")
             obj = getattr(importlib.import_module(module), attr)
             doc = json.loads(json.dumps(obj, default=lambda o: dataclasses.asdict(o)))
-            out.append(nodes.paragraph("", "", nodes.Text("From "), nodes.literal(attr, f"{module}.{attr}"),
-                                       nodes.Text(":")))
+            out.append(
+                nodes.paragraph("", "", nodes.Text("From "), nodes.literal(attr, f"{module}.{attr}"), nodes.Text(":"))
+            )
         else:
             argv = shlex.split(self.options["command"])
             if "plot" in self.options:  # the same run also writes a figure (--plot DIR), shown after the table
@@ -178,14 +189,23 @@ class DuavTable(SphinxDirective):
 
 class DuavFigure(SphinxDirective):
     required_arguments = 0
-    option_spec: ClassVar[dict[str, Any]] = {"command": directives.unchanged_required,
-                                             "file": directives.unchanged_required, "alt": directives.unchanged}
+    option_spec: ClassVar[dict[str, Any]] = {
+        "command": directives.unchanged_required,
+        "file": directives.unchanged_required,
+        "alt": directives.unchanged,
+    }
 
     def run(self) -> list[nodes.Node]:
         argv = shlex.split(self.options["command"])
         path = plot_run(self, argv, self.options["file"])
-        return [figure_node(self, path, f"duav {' '.join(argv)} --plot DIR  # writes DIR/{path.name}",
-                            self.options.get("alt", path.name))]
+        return [
+            figure_node(
+                self,
+                path,
+                f"duav {' '.join(argv)} --plot DIR  # writes DIR/{path.name}",
+                self.options.get("alt", path.name),
+            )
+        ]
 
 
 def plot_run(directive: SphinxDirective, argv: list[str], name: str) -> Path:

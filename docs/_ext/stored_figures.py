@@ -20,10 +20,36 @@ from pathlib import Path
 FIGURES = Path(__file__).resolve().parents[1] / "figures"
 ROOT = FIGURES.parents[1]
 
-_ROBUSTNESS = ["robustness", "--law", "tde-ismc-smooth,smc-smooth,tde-ismc,smc", "--plant", "realistic",
-               "--reference", "c", "--draws", "200", "--spread", "0.5", "--json"]
-_PREVIEW_ROBUSTNESS = ["robustness", "--law", "tde-preview", "--reference-source", "generated", "--plant",
-                       "realistic", "--reference", "c", "--draws", "200", "--spread", "0.5", "--json"]
+_ROBUSTNESS = [
+    "robustness",
+    "--law",
+    "tde-ismc-smooth,smc-smooth,tde-ismc,smc",
+    "--plant",
+    "realistic",
+    "--reference",
+    "c",
+    "--draws",
+    "200",
+    "--spread",
+    "0.5",
+    "--json",
+]
+_PREVIEW_ROBUSTNESS = [
+    "robustness",
+    "--law",
+    "tde-preview",
+    "--reference-source",
+    "generated",
+    "--plant",
+    "realistic",
+    "--reference",
+    "c",
+    "--draws",
+    "200",
+    "--spread",
+    "0.5",
+    "--json",
+]
 _SYSID = "chirp:amplitude_deg=5,f_start_hz=0.05,f_end_hz=5,duration_s=20,start_s=1"
 
 #: name -> the duav command lines (the last one's --json is stored; a {log} in an argument is a scratch file)
@@ -33,8 +59,24 @@ COMMANDS: dict[str, list[list[str]]] = {
     # the full acceptance is --monte-carlo 50; the stored run is a smaller one of the same campaign
     "identify-montecarlo": [["identify", "--monte-carlo", "5", "--seed", "0", "--json"]],
     "identify-lockstep": [
-        ["hil", "--interface", "virtual", "--lockstep", "--plant", "realistic", "--law", "tde-ismc-smooth",
-         "--reference", "c", "--duration", "22", "--sysid", _SYSID, "--log", "{log}"],
+        [
+            "hil",
+            "--interface",
+            "virtual",
+            "--lockstep",
+            "--plant",
+            "realistic",
+            "--law",
+            "tde-ismc-smooth",
+            "--reference",
+            "c",
+            "--duration",
+            "22",
+            "--sysid",
+            _SYSID,
+            "--log",
+            "{log}",
+        ],
         ["identify", "{log}", "--json"],
     ],
     "bound": [["bound", "--plant", "realistic", "--law", "tde-preview,tde-ismc-smooth,tde-ismc", "--json"]],
@@ -59,12 +101,17 @@ def refresh(name: str) -> Path:
         for argv in COMMANDS[name]:
             argv = [a.replace("{log}", log) for a in argv]
             print(f"[stored_figures] {name}: duav {' '.join(argv)}", file=sys.stderr, flush=True)
-            done = subprocess.run([sys.executable, "-m", "duav", *argv], cwd=ROOT, check=True, stdout=subprocess.PIPE,
-                                  text=True)
+            done = subprocess.run(
+                [sys.executable, "-m", "duav", *argv], cwd=ROOT, check=True, stdout=subprocess.PIPE, text=True
+            )
             out = done.stdout
-    doc = {"name": name, "command": command_text(name),
-           "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
-           "duav_version": metadata.version("duav"), "output": json.loads(out)}
+    doc = {
+        "name": name,
+        "command": command_text(name),
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "duav_version": metadata.version("duav"),
+        "output": json.loads(out),
+    }
     path = FIGURES / f"{name}.json"
     path.write_text(json.dumps(doc, indent=1) + "\n")
     return path

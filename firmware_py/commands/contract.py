@@ -14,8 +14,12 @@ HELP = "print the CAN contract document generated from the DBC"
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("contract", help=HELP, description="Print docs/can-contract.md: the rationale and "
-                              "the layout of every message and signal, generated from dbc/duav.dbc.")
+    p = subparsers.add_parser(
+        "contract",
+        help=HELP,
+        description="Print docs/can-contract.md: the rationale and "
+        "the layout of every message and signal, generated from dbc/duav.dbc.",
+    )
     p.add_argument("--markdown", action="store_true", help="markdown (the only format; kept for the docs' command)")
     p.set_defaults(func=_do_contract)
 
@@ -56,16 +60,11 @@ def markdown_layout() -> str:
             "",
             str(msg.comment or ""),
             "",
-            "| signal | start bit | length | bits | bytes | signed | scale | unit | min | max "
-            "| values / comment |",
+            "| signal | start bit | length | bits | bytes | signed | scale | unit | min | max | values / comment |",
             "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for sig in sorted(msg.signals, key=lambda s: s.start):
-            note = (
-                ", ".join(f"{k}={v}" for k, v in sig.choices.items())
-                if sig.choices
-                else str(sig.comment or "")
-            )
+            note = ", ".join(f"{k}={v}" for k, v in sig.choices.items()) if sig.choices else str(sig.comment or "")
             lines.append(
                 f"| `{sig.name}` | {sig.start} | {sig.length} | {sig.start}..{sig.start + sig.length - 1} "
                 f"| {_bytes_of(sig)} | {'yes' if sig.is_signed else 'no'} | {sig.scale:g} | {sig.unit or ''} "
@@ -161,41 +160,62 @@ def markdown_dronecan() -> str:
 
     shapes = busload.dronecan_transfers()
     defaults = ControllerSettings()
-    sent = {profile.ARRAY_COMMAND: ("controller", f"[dronecan] actuator_rate_hz ({defaults.actuator_rate_hz:g} Hz)",
-                                    shapes["ArrayCommand"]),
-            profile.ACTUATOR_STATUS: ("each servo", "the servo's (HIL: every 100 commands)", shapes["actuator.Status"]),
-            profile.AHRS_SOLUTION: ("the AHRS", "the AHRS's (HIL: every step)", shapes["ahrs.Solution"]),
-            profile.NODE_STATUS: ("controller (with a DroneCAN link)", "1 Hz", [8]),
-            profile.GET_NODE_INFO: ("controller answers", "on request", None)}
-    lines = ["", "## DroneCAN profile (29-bit frames)", "",
-             "With `[wire] actuators = \"dronecan\"` and/or `[wire] attitude = \"dronecan\"` (flags `--actuators`, "
-             "`--attitude`) the servo and feedback links are DroneCAN (UAVCAN v0) transfers; the flight computer's "
-             "link above stays on these 11-bit frames. Data type ids, signatures and layouts are the DSDL's as "
-             "shipped in the `dronecan` package (generated here, as this document is from the DBC); "
-             "`docs/dronecan.md` describes the profile.", "",
-             "| data type | id | signature | max payload B | sender | rate | frames as sent (bytes incl. tail) |",
-             "|---|---|---|---|---|---|---|"]
+    sent = {
+        profile.ARRAY_COMMAND: (
+            "controller",
+            f"[dronecan] actuator_rate_hz ({defaults.actuator_rate_hz:g} Hz)",
+            shapes["ArrayCommand"],
+        ),
+        profile.ACTUATOR_STATUS: ("each servo", "the servo's (HIL: every 100 commands)", shapes["actuator.Status"]),
+        profile.AHRS_SOLUTION: ("the AHRS", "the AHRS's (HIL: every step)", shapes["ahrs.Solution"]),
+        profile.NODE_STATUS: ("controller (with a DroneCAN link)", "1 Hz", [8]),
+        profile.GET_NODE_INFO: ("controller answers", "on request", None),
+    }
+    lines = [
+        "",
+        "## DroneCAN profile (29-bit frames)",
+        "",
+        'With `[wire] actuators = "dronecan"` and/or `[wire] attitude = "dronecan"` (flags `--actuators`, '
+        "`--attitude`) the servo and feedback links are DroneCAN (UAVCAN v0) transfers; the flight computer's "
+        "link above stays on these 11-bit frames. Data type ids, signatures and layouts are the DSDL's as "
+        "shipped in the `dronecan` package (generated here, as this document is from the DBC); "
+        "`docs/dronecan.md` describes the profile.",
+        "",
+        "| data type | id | signature | max payload B | sender | rate | frames as sent (bytes incl. tail) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name, (who, rate, frames) in sent.items():
         t = dsdl.data_type(name)
         kind = "service " if t.is_service else ""
-        lines.append(f"| `{name}` | {kind}{t.data_type_id} | `0x{t.signature:016X}` | {t.max_payload} | {who} | "
-                     f"{rate} | {'-' if frames is None else ', '.join(map(str, frames))} |")
-    lines += ["", "Node ids: the controller `[dronecan] node_id` (default 10); the AHRS `[dronecan] ahrs_node_id` "
-              "(0: any; the HIL's is 30); the HIL's servos 40-43. ArrayCommand: `actuator_id` = `[dronecan] "
-              "actuator_id_1..4`, UNITLESS (±1 = `rudder_limit_deg`) or POSITION (rad). ahrs.Solution: yaw from "
-              "the quaternion (unwrapped), yaw rate = angular_velocity z; refused as on the DBC path: transport "
-              "faults (CRC, toggle, start/end) as CRC_MISMATCH / MALFORMED, the transfer id as alive counter "
-              f"(repeat: STALE_COUNTER, step > {MAX_DELTA_COUNTER}: COUNTER_JUMP), non-finite values, a quaternion "
-              f"norm off 1 by more than {profile.QUATERNION_NORM_TOLERANCE}, yaw or rate outside the YAW_FEEDBACK "
-              "ranges.", "", "NodeStatus of the controller (one per 50 CTRL_STATUS, 1 Hz):", "",
-              "| CTRL_STATUS.STATE | health | mode | sub_mode | vendor_specific_status_code |", "|---|---|---|---|---|"]
+        lines.append(
+            f"| `{name}` | {kind}{t.data_type_id} | `0x{t.signature:016X}` | {t.max_payload} | {who} | "
+            f"{rate} | {'-' if frames is None else ', '.join(map(str, frames))} |"
+        )
+    lines += [
+        "",
+        "Node ids: the controller `[dronecan] node_id` (default 10); the AHRS `[dronecan] ahrs_node_id` "
+        "(0: any; the HIL's is 30); the HIL's servos 40-43. ArrayCommand: `actuator_id` = `[dronecan] "
+        "actuator_id_1..4`, UNITLESS (±1 = `rudder_limit_deg`) or POSITION (rad). ahrs.Solution: yaw from "
+        "the quaternion (unwrapped), yaw rate = angular_velocity z; refused as on the DBC path: transport "
+        "faults (CRC, toggle, start/end) as CRC_MISMATCH / MALFORMED, the transfer id as alive counter "
+        f"(repeat: STALE_COUNTER, step > {MAX_DELTA_COUNTER}: COUNTER_JUMP), non-finite values, a quaternion "
+        f"norm off 1 by more than {profile.QUATERNION_NORM_TOLERANCE}, yaw or rate outside the YAW_FEEDBACK "
+        "ranges.",
+        "",
+        "NodeStatus of the controller (one per 50 CTRL_STATUS, 1 Hz):",
+        "",
+        "| CTRL_STATUS.STATE | health | mode | sub_mode | vendor_specific_status_code |",
+        "|---|---|---|---|---|",
+    ]
     for state in CtrlState:
         for faults, what in ((0, "no fault"), (1, "a fault")):
             if state is CtrlState.FAILSAFE and not faults:
                 continue
             health, mode, sub, _ = profile.node_health_mode(int(state), faults)
-            lines.append(f"| {state.name} ({what}) | {health.removeprefix('HEALTH_')} | {mode.removeprefix('MODE_')} "
-                         f"| {sub} | CTRL_STATUS.FAULTS |")
+            lines.append(
+                f"| {state.name} ({what}) | {health.removeprefix('HEALTH_')} | {mode.removeprefix('MODE_')} "
+                f"| {sub} | CTRL_STATUS.FAULTS |"
+            )
     return "\n".join(lines) + "\n"
 
 

@@ -38,50 +38,106 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     can.cli.add_bus_arguments(p)
     p.set_defaults(interface="socketcan", channel="vcan0")
     p.add_argument("--rate-hz", type=config_key("rate_hz"), metavar="HZ", help="control rate [Hz] (default: 1000)")
-    p.add_argument("--law", type=config_key("law"), metavar="|".join(LAW_NAMES),
-                   help="control law until a CTRL_CMD says otherwise (default: tde-ismc-smooth)")
+    p.add_argument(
+        "--law",
+        type=config_key("law"),
+        metavar="|".join(LAW_NAMES),
+        help="control law until a CTRL_CMD says otherwise (default: tde-ismc-smooth)",
+    )
     # python-can's --timing is the CAN bit timing; on SocketCAN that belongs to the link (ip link), so this
     # flag takes the name for the task's timing, the configuration key of the same name
-    p.add_argument("--timing", dest="task_timing", type=config_key("timing"), metavar="timer|feedback",
-                   help="timer: own real-time deadlines; feedback: one step per valid YAW_FEEDBACK (lockstep)")
-    p.add_argument("--feedback-timeout-ms", type=config_key("feedback_timeout_ms"), metavar="MS",
-                   help="feedback timeout before FAILSAFE [ms] (default: 20)")
-    p.add_argument("--rudder-limit-deg", type=config_key("rudder_limit_deg"), metavar="DEG",
-                   help="rudder deflection limit [deg] (default: 35)")
-    p.add_argument("--rudder-rate-limit-deg-s", type=config_key("rudder_rate_limit_deg_s"), metavar="DEG_S",
-                   help="rudder slew-rate limit [deg/s], or inf (default: 400)")
-    p.add_argument("--plan-references", type=config_key("plan_references"), metavar="none|a|b|c|d|all",
-                   help="generated references whose tde-preview plans are made at start-up, before READY=1 (others: "
-                   "off the task when selected, taken up plan_latency_s later) (default: none)")
+    p.add_argument(
+        "--timing",
+        dest="task_timing",
+        type=config_key("timing"),
+        metavar="timer|feedback",
+        help="timer: own real-time deadlines; feedback: one step per valid YAW_FEEDBACK (lockstep)",
+    )
+    p.add_argument(
+        "--feedback-timeout-ms",
+        type=config_key("feedback_timeout_ms"),
+        metavar="MS",
+        help="feedback timeout before FAILSAFE [ms] (default: 20)",
+    )
+    p.add_argument(
+        "--rudder-limit-deg",
+        type=config_key("rudder_limit_deg"),
+        metavar="DEG",
+        help="rudder deflection limit [deg] (default: 35)",
+    )
+    p.add_argument(
+        "--rudder-rate-limit-deg-s",
+        type=config_key("rudder_rate_limit_deg_s"),
+        metavar="DEG_S",
+        help="rudder slew-rate limit [deg/s], or inf (default: 400)",
+    )
+    p.add_argument(
+        "--plan-references",
+        type=config_key("plan_references"),
+        metavar="none|a|b|c|d|all",
+        help="generated references whose tde-preview plans are made at start-up, before READY=1 (others: "
+        "off the task when selected, taken up plan_latency_s later) (default: none)",
+    )
     add_wire_arguments(p)
-    p.add_argument("--node-id", type=config_key("node_id"), metavar="N",
-                   help="this controller's DroneCAN node id, 1..127 (default: 10)")
+    p.add_argument(
+        "--node-id",
+        type=config_key("node_id"),
+        metavar="N",
+        help="this controller's DroneCAN node id, 1..127 (default: 10)",
+    )
     p.add_argument("--autostart", action="store_true", help="arm and track at boot without waiting for CTRL_CMD")
-    p.add_argument("--sysid", type=sysid_spec, metavar="SIGNAL[:FIELD=VALUE,...]",
-                   help="an excitation the controller starts itself, once, after start_s of TRACKING (the [sysid] "
-                   "keys): SIGNAL chirp, multisine, prbs or none; FIELDs amplitude_deg, f_start_hz, f_end_hz, "
-                   "duration_s, start_s (defaults 5, 0.05, 5, 20, 1), e.g. chirp:amplitude_deg=5,duration_s=20")
-    p.add_argument("--duration", type=number(0, MAX_DURATION_S, low_open=True, unit="s"), metavar="S",
-                   help=f"stop after S seconds, at most {MAX_DURATION_S:g} (default: run until signalled)")
+    p.add_argument(
+        "--sysid",
+        type=sysid_spec,
+        metavar="SIGNAL[:FIELD=VALUE,...]",
+        help="an excitation the controller starts itself, once, after start_s of TRACKING (the [sysid] "
+        "keys): SIGNAL chirp, multisine, prbs or none; FIELDs amplitude_deg, f_start_hz, f_end_hz, "
+        "duration_s, start_s (defaults 5, 0.05, 5, 20, 1), e.g. chirp:amplitude_deg=5,duration_s=20",
+    )
+    p.add_argument(
+        "--duration",
+        type=number(0, MAX_DURATION_S, low_open=True, unit="s"),
+        metavar="S",
+        help=f"stop after S seconds, at most {MAX_DURATION_S:g} (default: run until signalled)",
+    )
     p.add_argument("--config", metavar="FILE.toml", help="TOML configuration file")
-    p.add_argument("--check-config", metavar="FILE.toml", help="check FILE (with the flags given), print the "
-                   "effective settings with their units and exit: 0 if valid, 2 naming the key and its range if not")
-    p.add_argument("--check-install", action="store_true", help="check that deploy/duav-controller.service can run "
-                   "this interpreter (not under /home, /root or /run/user, which its ProtectHome= hides) and exit: 0 "
-                   "if so, 1 naming the path if not; with --check-config FILE, check FILE too")
-    p.add_argument("--print-config", action="store_true", help="print the commented configuration file (every "
-                   "key with its unit, range and default) and exit")
+    p.add_argument(
+        "--check-config",
+        metavar="FILE.toml",
+        help="check FILE (with the flags given), print the "
+        "effective settings with their units and exit: 0 if valid, 2 naming the key and its range if not",
+    )
+    p.add_argument(
+        "--check-install",
+        action="store_true",
+        help="check that deploy/duav-controller.service can run "
+        "this interpreter (not under /home, /root or /run/user, which its ProtectHome= hides) and exit: 0 "
+        "if so, 1 naming the path if not; with --check-config FILE, check FILE too",
+    )
+    p.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the commented configuration file (every key with its unit, range and default) and exit",
+    )
     p.add_argument("--verbose", action="store_true", help="debug logging")
 
 
 def add_wire_arguments(p: argparse.ArgumentParser) -> None:
     """``--actuators`` and ``--attitude``: the wire profile of each link (the ``[wire]`` keys; default: the
     configuration's, dbc)."""
-    p.add_argument("--actuators", type=config_key("actuators"), metavar="dbc|dronecan",
-                   help="the rudder servos' link: dbc (RUDDER_CMD) or dronecan (one actuator.ArrayCommand of the four "
-                   "rudders, the [dronecan] keys) (default: dbc)")
-    p.add_argument("--attitude", type=config_key("attitude"), metavar="dbc|dronecan",
-                   help="the yaw feedback's link: dbc (YAW_FEEDBACK) or dronecan (ahrs.Solution) (default: dbc)")
+    p.add_argument(
+        "--actuators",
+        type=config_key("actuators"),
+        metavar="dbc|dronecan",
+        help="the rudder servos' link: dbc (RUDDER_CMD) or dronecan (one actuator.ArrayCommand of the four "
+        "rudders, the [dronecan] keys) (default: dbc)",
+    )
+    p.add_argument(
+        "--attitude",
+        type=config_key("attitude"),
+        metavar="dbc|dronecan",
+        help="the yaw feedback's link: dbc (YAW_FEEDBACK) or dronecan (ahrs.Solution) (default: dbc)",
+    )
 
 
 def sysid_spec(text: str) -> dict[str, object]:
@@ -118,9 +174,16 @@ def _do_controller(args: argparse.Namespace) -> int:
     file = args.check_config or args.config
     settings = config.build(
         Path(file) if file else None,
-        rate_hz=args.rate_hz, law=args.law, timing=args.task_timing, feedback_timeout_ms=args.feedback_timeout_ms,
-        rudder_limit_deg=args.rudder_limit_deg, rudder_rate_limit_deg_s=args.rudder_rate_limit_deg_s,
-        plan_references=args.plan_references, actuators=args.actuators, attitude=args.attitude, node_id=args.node_id,
+        rate_hz=args.rate_hz,
+        law=args.law,
+        timing=args.task_timing,
+        feedback_timeout_ms=args.feedback_timeout_ms,
+        rudder_limit_deg=args.rudder_limit_deg,
+        rudder_rate_limit_deg_s=args.rudder_rate_limit_deg_s,
+        plan_references=args.plan_references,
+        actuators=args.actuators,
+        attitude=args.attitude,
+        node_id=args.node_id,
         **(args.sysid or {}),
     )
     if args.check_config:
@@ -148,8 +211,7 @@ def _do_controller(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m firmware_py``: the controller alone."""
-    parser = argparse.ArgumentParser(prog="python -m firmware_py", description=DESCRIPTION,
-                                     conflict_handler="resolve")
+    parser = argparse.ArgumentParser(prog="python -m firmware_py", description=DESCRIPTION, conflict_handler="resolve")
     add_arguments(parser)
     args = parser.parse_args(argv)
     try:

@@ -9,9 +9,13 @@ HELP = "decode a candump/asc/blf log with the E2E verdict of every frame"
 
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("decode", help=HELP, description="Decode every frame of a CAN log (candump -L .log, "
-                              ".asc, .blf, ...) against dbc/duav.dbc and print its signals and E2E verdict (ok, "
-                              "ok (n lost), or the rejection reason).")
+    p = subparsers.add_parser(
+        "decode",
+        help=HELP,
+        description="Decode every frame of a CAN log (candump -L .log, "
+        ".asc, .blf, ...) against dbc/duav.dbc and print its signals and E2E verdict (ok, "
+        "ok (n lost), or the rejection reason).",
+    )
     p.add_argument("log", metavar="LOG", help="the log file")
     p.set_defaults(func=_do_decode)
 

@@ -41,12 +41,28 @@ PRBS_ORDERS = range(3, 16)
 # feedback taps of a maximal-length Fibonacci LFSR of each order (XAPP 052; tests/unit/test_excitation.py checks
 # that every sequence has the two-valued autocorrelation of an m-sequence)
 PRBS_TAPS: dict[int, tuple[int, ...]] = {
-    3: (3, 2), 4: (4, 3), 5: (5, 3), 6: (6, 5), 7: (7, 6), 8: (8, 6, 5, 4), 9: (9, 5), 10: (10, 7), 11: (11, 9),
-    12: (12, 6, 4, 1), 13: (13, 4, 3, 1), 14: (14, 5, 3, 1), 15: (15, 14),
+    3: (3, 2),
+    4: (4, 3),
+    5: (5, 3),
+    6: (6, 5),
+    7: (7, 6),
+    8: (8, 6, 5, 4),
+    9: (9, 5),
+    10: (10, 7),
+    11: (11, 9),
+    12: (12, 6, 4, 1),
+    13: (13, 4, 3, 1),
+    14: (14, 5, 3, 1),
+    15: (15, 14),
 }
 # the defaults of a spec and of the [sysid] configuration keys: a 20 s log chirp of 5 deg over two decades
-DEFAULTS: dict[str, float] = {"amplitude_deg": 5.0, "f_start_hz": 0.05, "f_end_hz": 5.0, "duration_s": 20.0,
-                              "start_s": 1.0}
+DEFAULTS: dict[str, float] = {
+    "amplitude_deg": 5.0,
+    "f_start_hz": 0.05,
+    "f_end_hz": 5.0,
+    "duration_s": 20.0,
+    "start_s": 1.0,
+}
 FIELDS = tuple(DEFAULTS)
 _PRBS_CACHE: dict[int, tuple[int, ...]] = {}
 
@@ -102,15 +118,26 @@ class Excitation:
         set_ = object.__setattr__
         log_ratio = math.log(self.f_end_hz / self.f_start_hz)
         if log_ratio > 0:
-            set_(self, "_chirp", (2 * math.pi * self.f_start_hz * self.duration_s / log_ratio,
-                                  log_ratio / self.duration_s))
+            set_(
+                self,
+                "_chirp",
+                (2 * math.pi * self.f_start_hz * self.duration_s / log_ratio, log_ratio / self.duration_s),
+            )
         else:  # f_start = f_end: a sine; phase 2 pi f t
             set_(self, "_chirp", (2 * math.pi * self.f_start_hz, 0.0))
         set_(self, "_lines", self._multisine_lines() if self.signal == "multisine" else ())
         set_(self, "_bits", mls(prbs_order(self.f_start_hz, self.f_end_hz)) if self.signal == "prbs" else ())
         a, w, phi = (np.array([line[i] for line in self._lines]) for i in range(3))
-        set_(self, "_arrays", {"a": a[:, None], "w": w[:, None], "phi": phi[:, None],
-                               "bits": 2.0 * np.array(self._bits, dtype=float) - 1.0})
+        set_(
+            self,
+            "_arrays",
+            {
+                "a": a[:, None],
+                "w": w[:, None],
+                "phi": phi[:, None],
+                "bits": 2.0 * np.array(self._bits, dtype=float) - 1.0,
+            },
+        )
 
     def _multisine_lines(self) -> tuple[tuple[float, float, float], ...]:
         """(amplitude [deg], omega [rad/s], phase [rad]) of each line, Schroeder-phased and normalised to the peak."""
@@ -120,8 +147,9 @@ class Excitation:
         n = len(harmonics)
         w = np.array([2 * math.pi * h * f_res for h in harmonics])
         phi = np.array([-math.pi * k * (k - 1) / n for k in range(1, n + 1)])  # Schroeder
-        samples = min(MULTISINE_PEAK_MAX_SAMPLES,
-                      max(256, math.ceil(MULTISINE_PEAK_SAMPLES_PER_PERIOD * harmonics[-1])))
+        samples = min(
+            MULTISINE_PEAK_MAX_SAMPLES, max(256, math.ceil(MULTISINE_PEAK_SAMPLES_PER_PERIOD * harmonics[-1]))
+        )
         t = np.arange(samples) * (self.duration_s / samples)  # one period of the sum: the duration
         peak = float(np.max(np.abs(np.sin(w[:, None] * t + phi[:, None]).sum(axis=0))))
         a = self.amplitude_deg / peak

@@ -113,8 +113,13 @@ class TdeIsmc:
     ``tde_filter_s``: time constant of a low-pass on Lambda_hat [s] (0: eq. (6) to the letter).
     """
 
-    def __init__(self, model: NominalModel = NominalModel(), gains: TdeIsmcGains = TdeIsmcGains(),
-                 dt_s: float = 0.001, tde_filter_s: float = DEFAULT_TDE_FILTER_S) -> None:
+    def __init__(
+        self,
+        model: NominalModel = NominalModel(),
+        gains: TdeIsmcGains = TdeIsmcGains(),
+        dt_s: float = 0.001,
+        tde_filter_s: float = DEFAULT_TDE_FILTER_S,
+    ) -> None:
         _check_dt(dt_s)
         if not (tde_filter_s >= 0 and math.isfinite(tde_filter_s)):
             raise ValueError(f"tde_filter_s must be a finite number >= 0 s, got {tde_filter_s}")
@@ -143,9 +148,17 @@ class TdeIsmc:
         g = self.gains
         return self.c_psi_c * (de + g.k_n * e + g.k_i * integral_e)
 
-    def step(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
-             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False,
-             t_s: Value = None) -> Value:
+    def step(
+        self,
+        yaw_deg: Value,
+        yaw_rate_deg_s: Value,
+        yaw_ref_deg: Value,
+        yaw_rate_ref_deg_s: Value,
+        yaw_acc_ref_deg_s2: Value,
+        tau_prev_deg: Value,
+        saturated_prev: Value = False,
+        t_s: Value = None,
+    ) -> Value:
         """The raw command tau [deg] of this sample; ``tau_prev_deg`` is tau(t - L), the command last sent
         (``saturated_prev``, whether the limits changed it, is for the laws with anti-windup)."""
         m, g, dt = self.model, self.gains, self.dt_s
@@ -163,8 +176,9 @@ class TdeIsmc:
         else:  # the filtered TDE: Lambda_hat through 1/(T s + 1)
             self.lambda_hat = self.lambda_hat + self.filter_a * (lam - self.lambda_hat)
         tde = -self.lambda_hat / K  # eq. (6), TDE part: -K^-1 psi*''(t - L) + tau(t - L)
-        ismc = (Cc * yaw_acc_ref_deg_s2 + g.k_n * Cc * de + g.k_i * Cc * e
-                + g.k_sigma * sign(sigma)) / (K * m.c_psi)  # eq. (6), ISMC part: K^-1 C^-1 [...]
+        ismc = (Cc * yaw_acc_ref_deg_s2 + g.k_n * Cc * de + g.k_i * Cc * e + g.k_sigma * sign(sigma)) / (
+            K * m.c_psi
+        )  # eq. (6), ISMC part: K^-1 C^-1 [...]
         return tde + ismc
 
 
@@ -172,8 +186,7 @@ class Smc:
     """Classical SMC, eqs. (9), (10), for one rudder channel, with Lambda = Q psi*' + P psi* of the nominal
     model. Stateless (``reset`` does nothing)."""
 
-    def __init__(self, model: NominalModel = NominalModel(), gains: SmcGains = SmcGains(),
-                 dt_s: float = 0.001) -> None:
+    def __init__(self, model: NominalModel = NominalModel(), gains: SmcGains = SmcGains(), dt_s: float = 0.001) -> None:
         _check_dt(dt_s)
         self.model, self.gains, self.dt_s = model, gains, dt_s
         self.c_psi_c = model.c_psi * model.c  # C_psi c of eq. (9)
@@ -193,9 +206,17 @@ class Smc:
         """Sliding surface, eq. (9): s = C c de + K_s C c e."""
         return self.c_psi_c * (de + self.gains.k_s * e)
 
-    def step(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
-             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False,
-             t_s: Value = None) -> Value:
+    def step(
+        self,
+        yaw_deg: Value,
+        yaw_rate_deg_s: Value,
+        yaw_ref_deg: Value,
+        yaw_rate_ref_deg_s: Value,
+        yaw_acc_ref_deg_s2: Value,
+        tau_prev_deg: Value,
+        saturated_prev: Value = False,
+        t_s: Value = None,
+    ) -> Value:
         """The raw command tau [deg] of this sample (eq. (10) uses neither ``tau_prev_deg`` nor ``saturated_prev``)."""
         m, g = self.model, self.gains
         Cc = self.c_psi_c
@@ -203,9 +224,9 @@ class Smc:
         de = yaw_rate_ref_deg_s - yaw_rate_deg_s
         s = self.surface(e, de)  # eq. (9)
         lam = m.q * m.c * yaw_rate_deg_s + m.p * m.c * yaw_deg  # Lambda of eq. (2) with psi* = c psi
-        return (Cc * yaw_acc_ref_deg_s2 - m.c_psi * lam + g.k_s * Cc * de
-                + g.k_dot * sign(s)) / (m.k * m.c_psi)  # eq. (10)
-
+        return (Cc * yaw_acc_ref_deg_s2 - m.c_psi * lam + g.k_s * Cc * de + g.k_dot * sign(s)) / (
+            m.k * m.c_psi
+        )  # eq. (10)
 
 
 # --- the production laws: chattering-free, consistent with the rudder lag (issue 11) ------------------------------
@@ -232,8 +253,7 @@ class _FloatOps:
 class _ArrayOps:
     """... and on numpy arrays (a batch): the representation is chosen once, at the first sample."""
 
-    minimum, maximum, sqrt, abs, where = (staticmethod(f) for f in (np.minimum, np.maximum, np.sqrt, np.abs,
-                                                                     np.where))
+    minimum, maximum, sqrt, abs, where = (staticmethod(f) for f in (np.minimum, np.maximum, np.sqrt, np.abs, np.where))
 
 
 def _gain(t_s: float, dt_s: float) -> float:
@@ -263,8 +283,15 @@ class SmoothDesign:
     rho_margin: float = 4.0  # |K| r_delta / rho
 
     def __post_init__(self) -> None:
-        for name in ("rudder_lag_s", "rudder_limit_deg", "yaw_noise_deg", "yaw_rate_noise_deg_s", "lag_inversion",
-                     "separation", "rho_margin"):
+        for name in (
+            "rudder_lag_s",
+            "rudder_limit_deg",
+            "yaw_noise_deg",
+            "yaw_rate_noise_deg_s",
+            "lag_inversion",
+            "separation",
+            "rho_margin",
+        ):
             value = getattr(self, name)
             if not (value > 0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be a finite number > 0, got {value}")
@@ -354,8 +381,9 @@ class _Smooth:
         self.excess = z  # how far the last demand went past the command filter (S8)
         self.started = True
 
-    def _front(self, yaw: Value, rate: Value, yaw_ref: Value, rate_ref: Value, acc_ref: Value,
-               tau_prev: Value) -> tuple[Value, Value]:
+    def _front(
+        self, yaw: Value, rate: Value, yaw_ref: Value, rate_ref: Value, acc_ref: Value, tau_prev: Value
+    ) -> tuple[Value, Value]:
         """S1 and S3; returns the raw errors (e, de) of this sample."""
         e, de = yaw_ref - yaw, rate_ref - rate
         if not self.started:
@@ -405,9 +433,17 @@ class TdeIsmcSmooth(_Smooth):
                                               - K^-1 Lambda_hat                                      eq. (6)
     """
 
-    def step(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
-             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False,
-             t_s: Value = None) -> Value:
+    def step(
+        self,
+        yaw_deg: Value,
+        yaw_rate_deg_s: Value,
+        yaw_ref_deg: Value,
+        yaw_rate_ref_deg_s: Value,
+        yaw_acc_ref_deg_s2: Value,
+        tau_prev_deg: Value,
+        saturated_prev: Value = False,
+        t_s: Value = None,
+    ) -> Value:
         """The raw command tau [deg]; ``tau_prev_deg`` was sent last, ``saturated_prev``: the limits changed it."""
         m, dt = self.model, self.dt_s
         K, Cc = m.k, self.c_psi_c
@@ -427,8 +463,9 @@ class TdeIsmcSmooth(_Smooth):
         k_n, k_i = self.k_n, self.k_i
         sigma = Cc * (self.de_f + k_n * e + k_i * self.integral_e)  # S5, eq. (3)
         nu = self._reach(sigma, self.k_cap)
-        delta_raw = ((Cc * self.acc_ref_f + k_n * Cc * self.de_f + k_i * Cc * e + nu) / (K * m.c_psi)
-                     - self.lambda_hat / K)  # S7, eq. (6)
+        delta_raw = (Cc * self.acc_ref_f + k_n * Cc * self.de_f + k_i * Cc * e + nu) / (
+            K * m.c_psi
+        ) - self.lambda_hat / K  # S7, eq. (6)
         return self._back(delta_raw)
 
 
@@ -442,9 +479,17 @@ class SmcSmooth(_Smooth):
                               Lambda = Q c (psi_d' - de_f) + P c (psi_d - e_hat) (nominal model, filtered)  eq. (10)
     """
 
-    def step(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
-             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False,
-             t_s: Value = None) -> Value:
+    def step(
+        self,
+        yaw_deg: Value,
+        yaw_rate_deg_s: Value,
+        yaw_ref_deg: Value,
+        yaw_rate_ref_deg_s: Value,
+        yaw_acc_ref_deg_s2: Value,
+        tau_prev_deg: Value,
+        saturated_prev: Value = False,
+        t_s: Value = None,
+    ) -> Value:
         """The raw command tau [deg] (``saturated_prev`` is not used: eq. (10) has no integral)."""
         m = self.model
         Cc = self.c_psi_c
@@ -456,7 +501,6 @@ class SmcSmooth(_Smooth):
         lam = m.q * m.c * (yaw_rate_ref_deg_s - de) + m.p * m.c * (yaw_ref_deg - e)  # Lambda of eq. (2), filtered
         delta_raw = (Cc * self.acc_ref_f - m.c_psi * lam + k_s * Cc * de + nu) / (m.k * m.c_psi)  # S7, eq. (10)
         return self._back(delta_raw)
-
 
 
 # --- the preview law: a motion plan fed forward, the smooth law's loops around it (issue 21) ----------------------
@@ -514,14 +558,22 @@ class TdePreview(_Smooth):
 
     uses_preview = True
 
-    def __init__(self, model: NominalModel, design: SmoothDesign, dt_s: float, *, rudder_rate_limit_deg_s: float,
-                 plan_settings: Any = None) -> None:
+    def __init__(
+        self,
+        model: NominalModel,
+        design: SmoothDesign,
+        dt_s: float,
+        *,
+        rudder_rate_limit_deg_s: float,
+        plan_settings: Any = None,
+    ) -> None:
         from firmware_py.control.plan import PlanModel, PlanSettings  # here: the other laws need no planner
 
         self.smooth = TdeIsmcSmooth(model, design, dt_s)  # before the base's reset, which resets it too
         super().__init__(model, design, dt_s)
-        self.plan_model = PlanModel(float(np.mean(model.k)), float(np.mean(model.q)), float(np.mean(model.p)),
-                                    design.rudder_lag_s, dt_s)
+        self.plan_model = PlanModel(
+            float(np.mean(model.k)), float(np.mean(model.q)), float(np.mean(model.p)), design.rudder_lag_s, dt_s
+        )
         self.rudder_rate_limit_deg_s = min(rudder_rate_limit_deg_s, 1e9)  # "inf": no slew bound the solver sees
         self.plan_settings = plan_settings if plan_settings is not None else PlanSettings()
         self.omega_fb = self.lam / 2.0  # the tracking loop an octave below the reaching loop
@@ -535,8 +587,9 @@ class TdePreview(_Smooth):
         """What must be planned to follow the generated reference ``spec`` (None: SETPOINT, nothing)."""
         if spec is None:
             return None
-        return PlanRequest(self.plan_model, spec, self.design.rudder_limit_deg, self.rudder_rate_limit_deg_s,
-                           self.plan_settings)
+        return PlanRequest(
+            self.plan_model, spec, self.design.rudder_limit_deg, self.rudder_rate_limit_deg_s, self.plan_settings
+        )
 
     def preview(self, spec: Any, plans: Any = None) -> None:
         """The reference the controller generates from now on (a ``ReferenceSpec``, or None: no preview) and its
@@ -556,13 +609,28 @@ class TdePreview(_Smooth):
         self.s_aa: Value = 0.0
         self.locked: Value = False
 
-    def step(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
-             yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value = False,
-             t_s: Value = None) -> Value:
+    def step(
+        self,
+        yaw_deg: Value,
+        yaw_rate_deg_s: Value,
+        yaw_ref_deg: Value,
+        yaw_rate_ref_deg_s: Value,
+        yaw_acc_ref_deg_s2: Value,
+        tau_prev_deg: Value,
+        saturated_prev: Value = False,
+        t_s: Value = None,
+    ) -> Value:
         """The raw command tau [deg]; ``t_s`` is the reference's time [s] when the controller generates it."""
         if self.plans is None or t_s is None:
-            return self._streamed(yaw_deg, yaw_rate_deg_s, yaw_ref_deg, yaw_rate_ref_deg_s, yaw_acc_ref_deg_s2,
-                                  tau_prev_deg, saturated_prev)
+            return self._streamed(
+                yaw_deg,
+                yaw_rate_deg_s,
+                yaw_ref_deg,
+                yaw_rate_ref_deg_s,
+                yaw_acc_ref_deg_s2,
+                tau_prev_deg,
+                saturated_prev,
+            )
         dt = self.dt_s
         n = round(t_s / dt)
         d = self.design.feedback_delay_samples
@@ -575,8 +643,17 @@ class TdePreview(_Smooth):
         _, psi_p, rate_p, _ = self.plan.sample(max(n - d, self.plan.start))  # the feedback is d samples old
         return self._track(yaw_deg, yaw_rate_deg_s, tau_p, delta_p, psi_p, rate_p, tau_prev_deg)
 
-    def _track(self, yaw_deg: Value, yaw_rate_deg_s: Value, tau_p: Value, delta_p: Value, psi_p: Value,
-               rate_p: Value, tau_prev_deg: Value, w: Value = None) -> Value:
+    def _track(
+        self,
+        yaw_deg: Value,
+        yaw_rate_deg_s: Value,
+        tau_p: Value,
+        delta_p: Value,
+        psi_p: Value,
+        rate_p: Value,
+        tau_prev_deg: Value,
+        w: Value = None,
+    ) -> Value:
         """S1-S9 around a plan: its command tau_p and deflection delta_p now, its yaw psi_p and rate psi_p' where the
         feedback comes from (d samples back); ``w`` the tracking loop's frequency [rad/s] (default omega_fb)."""
         m, dt = self.model, self.dt_s
@@ -589,8 +666,9 @@ class TdePreview(_Smooth):
         self.delta_hat = self.delta_hat + self.a_delta * (tau_prev_deg - self.delta_hat)  # S1
         hist = self.delta_hat_hist
         delta_bar = 0.5 * (hist[d - 1] + hist[d]) if d >= 1 else 0.5 * (self.delta_hat + hist[0])
-        lam = (c * (yaw_rate_deg_s - self.rate_prev) / dt - K * delta_bar
-               - c * (m.q * yaw_rate_deg_s + m.p * yaw_deg))  # S2, eq. (5) less the nominal model
+        lam = (
+            c * (yaw_rate_deg_s - self.rate_prev) / dt - K * delta_bar - c * (m.q * yaw_rate_deg_s + m.p * yaw_deg)
+        )  # S2, eq. (5) less the nominal model
         self.rate_prev = yaw_rate_deg_s
         self.lambda_1 = self.lambda_1 + self.a_lambda * (lam - self.lambda_1)
         self.lambda_hat = self.lambda_hat + self.a_lambda * (self.lambda_1 - self.lambda_hat)
@@ -599,20 +677,28 @@ class TdePreview(_Smooth):
         self.de_1 = self.de_1 + self.a_omega * (de - self.de_1)
         self.de_f = self.de_f + self.a_omega * (self.de_1 - self.de_f)
         w = self.omega_fb if w is None else w
-        delta_d = (delta_p - Cc * (w * w * self.e_hat + 2.0 * w * self.de_f) / (K * m.c_psi)
-                   - self.lambda_hat / K)  # S5
+        delta_d = delta_p - Cc * (w * w * self.e_hat + 2.0 * w * self.de_f) / (K * m.c_psi) - self.lambda_hat / K  # S5
         o, limit = self.ops, self.design.rudder_limit_deg
         delta_d = o.minimum(o.maximum(delta_d, -limit), limit)  # S8
         return self.delta_hat + (tau_p - delta_p) + self.g * (delta_d - self.delta_hat)  # S9
 
     # -- SETPOINT: the reference a sample at a time ----------------------------------------------------------------
-    def _streamed(self, yaw_deg: Value, yaw_rate_deg_s: Value, yaw_ref_deg: Value, yaw_rate_ref_deg_s: Value,
-                  yaw_acc_ref_deg_s2: Value, tau_prev_deg: Value, saturated_prev: Value) -> Value:
+    def _streamed(
+        self,
+        yaw_deg: Value,
+        yaw_rate_deg_s: Value,
+        yaw_ref_deg: Value,
+        yaw_rate_ref_deg_s: Value,
+        yaw_acc_ref_deg_s2: Value,
+        tau_prev_deg: Value,
+        saturated_prev: Value,
+    ) -> Value:
         """F1-F4 (see the class docstring): a sine recognised in (psi_d, psi_d', psi_d'') is tracked in phase at the
         share the servo can deliver; anything else, the smooth law. Both run every sample (their state stays warm,
         the switch is bumpless as far as the loops go; the limits rate-limit the command as always)."""
-        smooth = self.smooth.step(yaw_deg, yaw_rate_deg_s, yaw_ref_deg, yaw_rate_ref_deg_s, yaw_acc_ref_deg_s2,
-                                  tau_prev_deg, saturated_prev)
+        smooth = self.smooth.step(
+            yaw_deg, yaw_rate_deg_s, yaw_ref_deg, yaw_rate_ref_deg_s, yaw_acc_ref_deg_s2, tau_prev_deg, saturated_prev
+        )
         o, m, dt = self.ops if self.started else _ops(yaw_deg), self.model, self.dt_s
         psi, rate, acc = yaw_ref_deg, yaw_rate_ref_deg_s, yaw_acc_ref_deg_s2
         a = self.a_sine  # F1: exponential-window means over T_sine
@@ -622,8 +708,12 @@ class TdePreview(_Smooth):
         s_pp, s_aa = o.maximum(self.s_pp, SINE_FLOOR_DEG2), o.maximum(self.s_aa, SINE_FLOOR_DEG2)
         w2 = -self.s_pa / s_pp  # F1: psi_d'' = -w² psi_d, least squares over the window
         residual = 1.0 - self.s_pa * self.s_pa / (s_pp * s_aa)  # 1 - corr(psi_d, psi_d'')²: 0 for a sine
-        self.locked = (self.s_pp > SINE_FLOOR_DEG2) & (self.s_aa > SINE_FLOOR_DEG2) & (w2 > self.w2_min) & (
-            residual < SINE_RESIDUAL)
+        self.locked = (
+            (self.s_pp > SINE_FLOOR_DEG2)
+            & (self.s_aa > SINE_FLOOR_DEG2)
+            & (w2 > self.w2_min)
+            & (residual < SINE_RESIDUAL)
+        )
         w2 = o.maximum(w2, self.w2_min)
         w = o.sqrt(w2)
         # F2: what one deg of yaw at w takes of deflection (H_delta) and of command (H_tau), eq. (1) with the lag
@@ -632,8 +722,13 @@ class TdePreview(_Smooth):
         ht_re, ht_im = hd_re - hd_im * w * T, hd_im + hd_re * w * T  # tau = (1 + j w T_delta) delta
         amplitude = o.sqrt(psi * psi + rate * rate / w2)  # A² = psi_d² + psi_d'²/w²
         need = o.maximum(amplitude * o.sqrt(ht_re * ht_re + ht_im * ht_im), 1e-9)  # the command amplitude at A
-        share = o.minimum(o.minimum(self.plan_settings.margin * self.design.rudder_limit_deg / need,
-                                    self.plan_settings.margin * self.rudder_rate_limit_deg_s / (need * w)), 1.0)  # F3
+        share = o.minimum(
+            o.minimum(
+                self.plan_settings.margin * self.design.rudder_limit_deg / need,
+                self.plan_settings.margin * self.rudder_rate_limit_deg_s / (need * w),
+            ),
+            1.0,
+        )  # F3
         psi_g, rate_g = share * psi, share * rate  # the feasible part, in phase
         quad = rate_g / w  # the quadrature component A s cos(theta)
         tau_p, delta_p = ht_re * psi_g + ht_im * quad, hd_re * psi_g + hd_im * quad  # F4: the sine's inverse
@@ -675,22 +770,30 @@ class PlanRequest:
 def make_plans(request: PlanRequest) -> tuple[Any, Any]:
     """(orbit, entry from rest) of ``request``: the QPs, a fraction of a second to a second each; never called on the
     control task's thread (``firmware_py.planning`` runs it in a worker, or before READY=1)."""
-    return reference_plans(request.model, request.spec, request.rudder_limit_deg, request.rudder_rate_limit_deg_s,
-                           request.settings)
+    return reference_plans(
+        request.model, request.spec, request.rudder_limit_deg, request.rudder_rate_limit_deg_s, request.settings
+    )
 
 
 @functools.lru_cache(maxsize=32)
-def reference_plans(model: Any, spec: Any, rudder_limit_deg: float, rudder_rate_limit_deg_s: float,
-                    settings: Any) -> tuple[Any, Any]:
+def reference_plans(
+    model: Any, spec: Any, rudder_limit_deg: float, rudder_rate_limit_deg_s: float, settings: Any
+) -> tuple[Any, Any]:
     """(orbit, entry from rest at the reference's start) of a generated reference: the QPs of ``firmware_py.control.
     plan``, made once per process and argument set (each a fraction of a second to a second here)."""
     from firmware_py.control.plan import Planner
     from firmware_py.control.references import evaluate
 
     period = round(spec.period_s / model.dt_s)
-    planner = Planner(model, evaluate(spec, np.arange(period) * model.dt_s)[0], rudder_limit_deg=rudder_limit_deg,
-                      rudder_rate_limit_deg_s=rudder_rate_limit_deg_s, settings=settings)
+    planner = Planner(
+        model,
+        evaluate(spec, np.arange(period) * model.dt_s)[0],
+        rudder_limit_deg=rudder_limit_deg,
+        rudder_rate_limit_deg_s=rudder_rate_limit_deg_s,
+        settings=settings,
+    )
     orbit = planner.orbit()
     return orbit, planner.entry(orbit, 0, (0.0, 0.0, 0.0), 0.0)
+
 
 ControlLaw = TdeIsmc | Smc | TdeIsmcSmooth | SmcSmooth | TdePreview

@@ -52,13 +52,17 @@ class RudderLimits:
             raise ValueError(f"rudder_rate_limit_deg_s must be > 0 deg/s, got {self.rudder_rate_limit_deg_s}")
         if not (self.rudder_resolution_deg >= 0 and math.isfinite(self.rudder_resolution_deg)):
             raise ValueError(f"rudder_resolution_deg must be a finite value >= 0 deg, got {self.rudder_resolution_deg}")
-        edge = (grid_edge(self.rudder_limit_deg, self.rudder_resolution_deg)
-                if self.rudder_resolution_deg > 0 and math.isfinite(self.rudder_limit_deg) else self.rudder_limit_deg)
+        edge = (
+            grid_edge(self.rudder_limit_deg, self.rudder_resolution_deg)
+            if self.rudder_resolution_deg > 0 and math.isfinite(self.rudder_limit_deg)
+            else self.rudder_limit_deg
+        )
         object.__setattr__(self, "grid_edge_deg", edge)
         object.__setattr__(self, "rate_limited", math.isfinite(self.rudder_rate_limit_deg_s))
         object.__setattr__(self, "deflection_limited", math.isfinite(self.rudder_limit_deg))
-        object.__setattr__(self, "limited", self.rate_limited or self.deflection_limited
-                           or self.rudder_resolution_deg > 0)
+        object.__setattr__(
+            self, "limited", self.rate_limited or self.deflection_limited or self.rudder_resolution_deg > 0
+        )
 
 
 def grid_edge(limit: float, resolution: float) -> float:

@@ -72,9 +72,13 @@ class PlanModel:
 
     def discrete(self) -> tuple[Array, Array]:
         """(A_d, B_d) of x = [psi, psi', delta] over one period L, command held (eq. (1) with the lag)."""
-        a = np.array([[0.0, 1.0, 0.0],
-                      [self.p, self.q, 4.0 * self.k],  # psi'' = 4 K delta + Q psi' + P psi, eq. (1) summed
-                      [0.0, 0.0, -1.0 / self.rudder_lag_s]])  # T_delta delta' = tau - delta
+        a = np.array(
+            [
+                [0.0, 1.0, 0.0],
+                [self.p, self.q, 4.0 * self.k],  # psi'' = 4 K delta + Q psi' + P psi, eq. (1) summed
+                [0.0, 0.0, -1.0 / self.rudder_lag_s],
+            ]
+        )  # T_delta delta' = tau - delta
         b = np.array([0.0, 0.0, 1.0 / self.rudder_lag_s])
         augmented = np.zeros((4, 4))
         augmented[:3, :3], augmented[:3, 3] = a, b
@@ -163,9 +167,11 @@ class _Block:
     def inside(self, starts: Array, knots: Array, before: Array, rows: npt.NDArray[np.int64]) -> Array:
         """The states at periods ``rows`` (< m) of every block: (nb, len(rows), 3, ...)."""
         prevs = np.concatenate([before[None], knots[:-1]])
-        return (np.einsum("ikl,jl...->jik...", self.power[rows], starts[:-1])
-                + np.einsum("ik,j...->jik...", self.ramp_a[rows], prevs)
-                + np.einsum("ik,j...->jik...", self.ramp_b[rows], knots))
+        return (
+            np.einsum("ikl,jl...->jik...", self.power[rows], starts[:-1])
+            + np.einsum("ik,j...->jik...", self.ramp_a[rows], prevs)
+            + np.einsum("ik,j...->jik...", self.ramp_b[rows], knots)
+        )
 
 
 def _commands(knots: Array, before: float, m: int) -> Array:
@@ -199,8 +205,15 @@ class Planner:
     """Makes the plans of one periodic reference, given as its yaw psi_d [deg] at every control period over one
     period, for one nominal model, servo and ``settings``: ``orbit()`` once, then ``entry(...)`` per entry."""
 
-    def __init__(self, model: PlanModel, reference: npt.ArrayLike, *, rudder_limit_deg: float,
-                 rudder_rate_limit_deg_s: float, settings: PlanSettings = PlanSettings()) -> None:
+    def __init__(
+        self,
+        model: PlanModel,
+        reference: npt.ArrayLike,
+        *,
+        rudder_limit_deg: float,
+        rudder_rate_limit_deg_s: float,
+        settings: PlanSettings = PlanSettings(),
+    ) -> None:
         self.r = np.asarray(reference, dtype=float)
         period = len(self.r)
         dt = model.dt_s
@@ -219,10 +232,31 @@ class Planner:
         self.w = every * dt
         self.rows = np.arange(0, m, every)  # the error samples inside a block
 
-    def _window(self, psi: Array, target: Array, nb: int, *, cyclic: bool, extra: int,
-                equality: tuple[Array, Array], before: float = 0.0) -> Array:
-        return _solve_window(psi, target, self.w, self.lam, self.settings.eps, nb, self.limit, self.move,
-                             cyclic=cyclic, extra=extra, equality=equality, before=before)
+    def _window(
+        self,
+        psi: Array,
+        target: Array,
+        nb: int,
+        *,
+        cyclic: bool,
+        extra: int,
+        equality: tuple[Array, Array],
+        before: float = 0.0,
+    ) -> Array:
+        return _solve_window(
+            psi,
+            target,
+            self.w,
+            self.lam,
+            self.settings.eps,
+            nb,
+            self.limit,
+            self.move,
+            cyclic=cyclic,
+            extra=extra,
+            equality=equality,
+            before=before,
+        )
 
     def orbit(self) -> Orbit:
         """The periodic orbit, in v = [U (nb), x_s (3)]: cyclic, U_{-1} = U_{nb-1} and x(Np) = x_s."""
@@ -232,9 +266,15 @@ class Planner:
         knots_map, start_map = eye[:nb], eye[nb:]  # each knot and the start state as maps of v
         starts = block.starts(nb, start_map, knots_map, knots_map[-1])
         psi = block.inside(starts, knots_map, knots_map[-1], self.rows)[:, :, 0].reshape(-1, nb + 3)
-        z = self._window(psi, self.r[_sample_rows(nb, m, self.rows)], nb, cyclic=True, extra=3,
-                         equality=(starts[-1] - start_map, np.zeros(3)))  # x(Np) - x_s = 0
-        knots, x_s = z[:nb], z[2 * nb:]
+        z = self._window(
+            psi,
+            self.r[_sample_rows(nb, m, self.rows)],
+            nb,
+            cyclic=True,
+            extra=3,
+            equality=(starts[-1] - start_map, np.zeros(3)),
+        )  # x(Np) - x_s = 0
+        knots, x_s = z[:nb], z[2 * nb :]
         return Orbit(_commands(knots, knots[-1], m), _trajectory(block, x_s, knots, knots[-1]))
 
     def entry(self, orbit: Orbit, start: int, x0: npt.ArrayLike, command_before_deg: float) -> MotionPlan:
@@ -254,13 +294,22 @@ class Planner:
         join_knot = orbit.command[phase - 1]  # the command the orbit holds at that phase (index -1: its last)
         last = np.zeros((1, nb0))
         last[0, -1] = 1.0
-        z = self._window(psi[:, :-1], target, nb0, cyclic=False, extra=0,
-                         equality=(np.vstack([starts[-1][:, :-1], last]),
-                                   np.concatenate([orbit.state[phase] - starts[-1][:, -1], [join_knot]])),
-                         before=command_before_deg)
+        z = self._window(
+            psi[:, :-1],
+            target,
+            nb0,
+            cyclic=False,
+            extra=0,
+            equality=(
+                np.vstack([starts[-1][:, :-1], last]),
+                np.concatenate([orbit.state[phase] - starts[-1][:, -1], [join_knot]]),
+            ),
+            before=command_before_deg,
+        )
         knots = z[:nb0]
-        return MotionPlan(start, _commands(knots, command_before_deg, m),
-                          _trajectory(block, x0, knots, command_before_deg), orbit)
+        return MotionPlan(
+            start, _commands(knots, command_before_deg, m), _trajectory(block, x0, knots, command_before_deg), orbit
+        )
 
 
 def _sample_rows(nb: int, m: int, rows: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
@@ -268,8 +317,21 @@ def _sample_rows(nb: int, m: int, rows: npt.NDArray[np.int64]) -> npt.NDArray[np
     return (np.arange(nb)[:, None] * m + rows[None, :]).ravel()
 
 
-def _solve_window(design: Array, target: Array, w: float, lam: float, eps: float, nb: int, limit: float, move: float,
-                  *, cyclic: bool, extra: int, equality: tuple[Array, Array], before: float = 0.0) -> Array:
+def _solve_window(
+    design: Array,
+    target: Array,
+    w: float,
+    lam: float,
+    eps: float,
+    nb: int,
+    limit: float,
+    move: float,
+    *,
+    cyclic: bool,
+    extra: int,
+    equality: tuple[Array, Array],
+    before: float = 0.0,
+) -> Array:
     """One window's QP in z = [U (nb), S (nb), extra]: w |design [U; extra] - target|^2 + lam sum S + eps |U|^2,
     S_j >= |U_j - U_{j-1}| (U_{-1}: the last knot if cyclic, else ``before``), |U| <= limit, S <= move."""
     nz = 2 * nb + extra
@@ -280,7 +342,7 @@ def _solve_window(design: Array, target: Array, w: float, lam: float, eps: float
     h[np.arange(nb, 2 * nb), np.arange(nb, 2 * nb)] += 2e-9  # DAQP needs a positive definite H: S barely weighed
     f = np.zeros(nz)
     f[cols] = -2.0 * w * design.T @ target
-    f[nb:2 * nb] = lam
+    f[nb : 2 * nb] = lam
     diff = np.eye(nb) - np.eye(nb, k=-1)
     if cyclic:
         diff[0, nb - 1] = -1.0
@@ -288,8 +350,8 @@ def _solve_window(design: Array, target: Array, w: float, lam: float, eps: float
     if not cyclic:
         prior[0] = before
     moves = np.zeros((2 * nb, nz))
-    moves[:nb, :nb], moves[:nb, nb:2 * nb] = diff, -np.eye(nb)  # U_j - U_{j-1} - S_j <= prior
-    moves[nb:, :nb], moves[nb:, nb:2 * nb] = -diff, -np.eye(nb)  # U_{j-1} - U_j - S_j <= -prior
+    moves[:nb, :nb], moves[:nb, nb : 2 * nb] = diff, -np.eye(nb)  # U_j - U_{j-1} - S_j <= prior
+    moves[nb:, :nb], moves[nb:, nb : 2 * nb] = -diff, -np.eye(nb)  # U_{j-1} - U_j - S_j <= -prior
     eq_a, eq_b = equality
     eq = np.zeros((len(eq_b), nz))
     eq[:, cols[: eq_a.shape[1]]] = eq_a

@@ -42,8 +42,7 @@ def bus_load(
 ) -> float:
     """Fraction of bus time (0..1+) used by the given DBC messages at the given rates (frames/s)."""
     bits_per_s = sum(
-        rate * frame_bits_worst_case(dbc.message(name).length, stuffing)
-        for name, rate in messages_per_second.items()
+        rate * frame_bits_worst_case(dbc.message(name).length, stuffing) for name, rate in messages_per_second.items()
     )
     return bits_per_s / bitrate_bps
 
@@ -55,6 +54,7 @@ def nominal_rates(
 
     ``rate_hz`` is the control rate (``YAW_FEEDBACK`` and ``RUDDER_CMD``); ``setpoint_rate_hz`` defaults to it.
     """
+
     def hz(name: str) -> float:
         return 1.0 / dbc.cycle_time_s(name)
 
@@ -114,12 +114,19 @@ def dronecan_transfers() -> dict[str, list[int]]:
     array = profile.ActuatorCommander(10).frames(RudderCmd((0.0, 0.0, 0.0, 0.0)))
     _, solution = profile.ahrs_solution(30, 0.0, 0.0, 0)
     _, status = profile.servo_status(40, 1, 0.0, 0)
-    return {"ArrayCommand": [len(f) for f in array], "ahrs.Solution": [len(f) for f in solution],
-            "actuator.Status": [len(f) for f in status]}
+    return {
+        "ArrayCommand": [len(f) for f in array],
+        "ahrs.Solution": [len(f) for f in solution],
+        "actuator.Status": [len(f) for f in status],
+    }
 
 
-def dronecan_table(dbc_rates: dict[str, float], transfers_per_s: dict[str, float],
-                   bitrate_bps: float = DEFAULT_BITRATE_BPS, goal: float = 0.5) -> str:
+def dronecan_table(
+    dbc_rates: dict[str, float],
+    transfers_per_s: dict[str, float],
+    bitrate_bps: float = DEFAULT_BITRATE_BPS,
+    goal: float = 0.5,
+) -> str:
     """Text table of a bus shared by the DBC's frames (the flight computer's link) and the DroneCAN transfers."""
     shapes = dronecan_transfers()
     rows = [f"{'message':<16}{'rate Hz':>9}{'frames':>7}{'bits':>6}{'load %':>9}{'no-stuff %':>12}"]
@@ -141,8 +148,12 @@ def dronecan_table(dbc_rates: dict[str, float], transfers_per_s: dict[str, float
     return "\n".join(rows)
 
 
-def dronecan_load(dbc_rates: dict[str, float], transfers_per_s: dict[str, float],
-                  bitrate_bps: float = DEFAULT_BITRATE_BPS, stuffing: bool = True) -> float:
+def dronecan_load(
+    dbc_rates: dict[str, float],
+    transfers_per_s: dict[str, float],
+    bitrate_bps: float = DEFAULT_BITRATE_BPS,
+    stuffing: bool = True,
+) -> float:
     """The bus load of ``dronecan_table``."""
     shapes = dronecan_transfers()
     bits = sum(rate * transfer_bits(shapes[name], stuffing) for name, rate in transfers_per_s.items())

@@ -139,8 +139,11 @@ def _converter(annotation: object, sig: Signal) -> Callable[[float | int], objec
     if annotation is bool:
         return bool
     if isinstance(annotation, type) and issubclass(annotation, Enum):  # IntEnum, IntFlag: every valid raw value
-        table = {v: annotation(v) for v in range(int(sig.minimum), int(sig.maximum) + 1)  # type: ignore[arg-type]
-                 if issubclass(annotation, Flag) or v in sig.choices}
+        table = {
+            v: annotation(v)
+            for v in range(int(sig.minimum), int(sig.maximum) + 1)  # type: ignore[arg-type]
+            if issubclass(annotation, Flag) or v in sig.choices
+        }
         return table.__getitem__
     if annotation is int:
         return int
@@ -170,6 +173,7 @@ def _raw_interval(sig: Signal, lo: float, hi: float) -> tuple[int, int]:
             between = (inner + outer) // 2
             inner, outer = (between, outer) if inside(between) else (inner, between)
         return inner
+
     return edge(mid, r_min), edge(mid, r_max)
 
 
@@ -186,16 +190,22 @@ class Layout:
     ``counter_shift``: where the alive counter sits. ``sizes``: signals per field (all 1: the fields are the signals).
     """
 
-    unpack: tuple[tuple[str, int, int, int, bool, int, int, frozenset[int] | None, float, float,
-                        Callable[[float | int], object]], ...]
+    unpack: tuple[
+        tuple[str, int, int, int, bool, int, int, frozenset[int] | None, float, float, Callable[[float | int], object]],
+        ...,
+    ]
     pack: tuple[tuple[int, int, float, float, Callable[[float], int | float] | None], ...]
     counter_shift: int
     sizes: tuple[int, ...]
 
 
-def _layout(message: DbcMessage, fields_: tuple[tuple[str, tuple[str, ...]], ...],
-            converters: tuple[Callable[[float | int], object], ...],
-            checks: list[tuple[str, float, float, frozenset[int] | None]], counter: str) -> Layout | None:
+def _layout(
+    message: DbcMessage,
+    fields_: tuple[tuple[str, tuple[str, ...]], ...],
+    converters: tuple[Callable[[float | int], object], ...],
+    checks: list[tuple[str, float, float, frozenset[int] | None]],
+    counter: str,
+) -> Layout | None:
     """The generated packing of ``message``, or None where cantools must pack it (see the module docstring)."""
     if message.length != FRAME_LENGTH or message.is_multiplexed() or message.is_container:
         return None
@@ -211,8 +221,21 @@ def _layout(message: DbcMessage, fields_: tuple[tuple[str, tuple[str, ...]], ...
             sign = 1 << (sig.length - 1) if sig.is_signed else 0
             lo, hi, choices = checked.get(name, (-math.inf, math.inf, None))
             raw_lo, raw_hi = _raw_interval(sig, lo, hi)
-            unpack.append((name, sig.start, mask, sign, name in checked, raw_lo, raw_hi, choices, sig.scale,
-                           sig.offset, convert if len(names) == 1 else float))
+            unpack.append(
+                (
+                    name,
+                    sig.start,
+                    mask,
+                    sign,
+                    name in checked,
+                    raw_lo,
+                    raw_hi,
+                    choices,
+                    sig.scale,
+                    sig.offset,
+                    convert if len(names) == 1 else float,
+                )
+            )
             linear = type(sig.conversion) is LinearConversion and not sig.is_float
             to_raw = None if linear else sig.conversion.numeric_scaled_to_raw
             pack.append((sig.start, mask, sig.scale, sig.offset, to_raw))
@@ -254,14 +277,17 @@ class MessageSpec:
             if raw & sign:  # two's complement
                 raw -= sign << 1
             if checked and (not lo <= raw <= hi or (choices is not None and raw not in choices)):
-                return signal_problem(self.name, self.dbc_message.get_signal_by_name(name),  # type: ignore[return-value]
-                                      raw * scale + offset)
+                return signal_problem(
+                    self.name,
+                    self.dbc_message.get_signal_by_name(name),  # type: ignore[return-value]
+                    raw * scale + offset,
+                )
             args.append(convert(raw * scale + offset))
         if self.single_fields is not None:
             return self.cls(*args)  # type: ignore[no-any-return]
         grouped, k = [], 0
         for n in layout.sizes:  # type: ignore[union-attr]
-            grouped.append(args[k] if n == 1 else tuple(args[k:k + n]))
+            grouped.append(args[k] if n == 1 else tuple(args[k : k + n]))
             k += n
         return self.cls(*grouped)  # type: ignore[no-any-return]
 
@@ -280,7 +306,8 @@ class MessageSpec:
                 values.extend(value)
         x = 0
         for v, (name, lo, hi, integral, choices), (shift, mask, scale, offset, to_raw) in zip(
-                values, self.encode_checks, layout.pack, strict=True):  # type: ignore[union-attr]
+            values, self.encode_checks, layout.pack, strict=True
+        ):  # type: ignore[union-attr]
             if type(v) is not float and (isinstance(v, bool) or not isinstance(v, (int, float))):
                 raise ValueError(f"{self.name}.{name} = {v!r} is not a number")
             if not lo <= v <= hi or (integral and v != int(v)) or (choices is not None and v not in choices):
@@ -310,8 +337,10 @@ class MessageSpec:
         """The typed message of decoded physical values (CRC and counter keys are ignored)."""
         if self.single_fields is not None:  # every field one signal (all but RUDDER_CMD): one pass
             return self.cls(*[convert(values[name]) for name, convert in self.single_fields])  # type: ignore[no-any-return]
-        args = [convert(values[names[0]]) if len(names) == 1 else tuple(float(values[s]) for s in names)
-                for (_, names), convert in zip(self.fields, self.converters, strict=True)]
+        args = [
+            convert(values[names[0]]) if len(names) == 1 else tuple(float(values[s]) for s in names)
+            for (_, names), convert in zip(self.fields, self.converters, strict=True)
+        ]
         return self.cls(*args)  # type: ignore[no-any-return]
 
     def problem(self, values: SignalValues) -> tuple[RejectReason, str] | None:
@@ -348,8 +377,10 @@ def _spec(cls: type) -> MessageSpec:
     message = dbc.message(name)
     hints = typing.get_type_hints(cls)
     fields_ = tuple((f.name, tuple(f.metadata["signals"])) for f in fields(cls))
-    converters = tuple(_converter(hints[attr], message.get_signal_by_name(names[0])) if len(names) == 1 else float
-                       for attr, names in fields_)
+    converters = tuple(
+        _converter(hints[attr], message.get_signal_by_name(names[0])) if len(names) == 1 else float
+        for attr, names in fields_
+    )
     checks, encode_checks = [], []
     for _, names in fields_:
         for s in names:
@@ -364,11 +395,26 @@ def _spec(cls: type) -> MessageSpec:
             encode_checks.append((s, lo - tol, hi + tol, sig.scale == 1 and sig.offset == 0, choices))
     data_ids = dbc.e2e_data_ids(name)
     crc, counter = (dbc.crc_signal(name), dbc.counter_signal(name)) if data_ids is not None else ("", "")
-    single = (tuple((names[0], c) for (_, names), c in zip(fields_, converters, strict=True))
-              if all(len(names) == 1 for _, names in fields_) else None)
-    return MessageSpec(cls, name, message.frame_id, message, data_ids, fields_, converters, tuple(checks),
-                       tuple(encode_checks), crc, counter, single, _layout(message, fields_, converters, checks,
-                                                                           counter))
+    single = (
+        tuple((names[0], c) for (_, names), c in zip(fields_, converters, strict=True))
+        if all(len(names) == 1 for _, names in fields_)
+        else None
+    )
+    return MessageSpec(
+        cls,
+        name,
+        message.frame_id,
+        message,
+        data_ids,
+        fields_,
+        converters,
+        tuple(checks),
+        tuple(encode_checks),
+        crc,
+        counter,
+        single,
+        _layout(message, fields_, converters, checks, counter),
+    )
 
 
 @functools.cache
@@ -543,8 +589,15 @@ class Decoder:
     def decode_can(self, frame: can.Message) -> DecodeResult:
         """``decode`` of a python-can message."""
         try:
-            result = self._decode(frame.arbitration_id, frame.data, frame.is_extended_id, frame.is_remote_frame,
-                                  frame.is_error_frame, frame.is_fd, frame.dlc)
+            result = self._decode(
+                frame.arbitration_id,
+                frame.data,
+                frame.is_extended_id,
+                frame.is_remote_frame,
+                frame.is_error_frame,
+                frame.is_fd,
+                frame.dlc,
+            )
         except Exception as exc:  # the decoder must never raise on bus input
             result = _malformed(getattr(frame, "arbitration_id", -1), exc)
         return self._count(result)
@@ -577,7 +630,13 @@ class Decoder:
         return result
 
     def _decode(
-        self, frame_id: int, data: bytes, is_extended_id: bool, is_remote: bool, is_error: bool, is_fd: bool,
+        self,
+        frame_id: int,
+        data: bytes,
+        is_extended_id: bool,
+        is_remote: bool,
+        is_error: bool,
+        is_fd: bool,
         dlc: int | None,
     ) -> DecodeResult:
         if is_error:
@@ -587,8 +646,9 @@ class Decoder:
         if is_extended_id:
             return Rejected(RejectReason.EXTENDED_ID, frame_id, f"29-bit id 0x{frame_id:08X}; contract is 11-bit only")
         if is_fd:
-            return Rejected(RejectReason.FD_FRAME, frame_id,
-                            f"CAN FD frame on id 0x{frame_id:03X}; contract is classical CAN")
+            return Rejected(
+                RejectReason.FD_FRAME, frame_id, f"CAN FD frame on id 0x{frame_id:03X}; contract is classical CAN"
+            )
         spec = self._specs.get(frame_id)
         if spec is None:
             return Rejected(RejectReason.UNKNOWN_ID, frame_id, f"id 0x{frame_id:03X} is not in the contract")
@@ -596,8 +656,11 @@ class Decoder:
         if len(payload) != FRAME_LENGTH:
             return Rejected(RejectReason.WRONG_LENGTH, frame_id, f"{spec.name}: {len(payload)} bytes, expected 8")
         if dlc is not None and dlc != FRAME_LENGTH:
-            return Rejected(RejectReason.WRONG_LENGTH, frame_id,
-                            f"{spec.name}: DLC {dlc} with {len(payload)} data bytes, expected DLC 8")
+            return Rejected(
+                RejectReason.WRONG_LENGTH,
+                frame_id,
+                f"{spec.name}: DLC {dlc} with {len(payload)} data bytes, expected DLC 8",
+            )
         delta: int | None = None
         if spec.data_ids is not None:
             if not e2e_p02_check(payload, spec.data_ids, length=FRAME_LENGTH):
@@ -611,12 +674,17 @@ class Decoder:
                 jump = self._jump.get(spec.name)
                 step = None if jump is None else (counter - jump) % COUNTER_MODULO
                 if step == 0:
-                    return Rejected(RejectReason.STALE_COUNTER, frame_id,
-                                    f"{spec.name}: counter {counter} repeated (the last jump)")
+                    return Rejected(
+                        RejectReason.STALE_COUNTER, frame_id, f"{spec.name}: counter {counter} repeated (the last jump)"
+                    )
                 if step != 1:  # the reference stays: a replayed old frame must not cost the genuine one after it
                     self._jump[spec.name] = counter
-                    return Rejected(RejectReason.COUNTER_JUMP, frame_id, f"{spec.name}: counter jumped by {delta} "
-                                    f"(max {self.max_delta_counter}); the next frame after it resynchronises")
+                    return Rejected(
+                        RejectReason.COUNTER_JUMP,
+                        frame_id,
+                        f"{spec.name}: counter jumped by {delta} "
+                        f"(max {self.max_delta_counter}); the next frame after it resynchronises",
+                    )
                 delta = 1  # the frame after the jump: resynchronised (frames lost in the jump unknown mod 16)
         if spec.layout is not None:  # the generated codec: checks on the raw integers
             message = spec.unpacked(payload)

@@ -170,7 +170,7 @@ class _Emitter:
             self.put(d, f"if {r} > {hi!r}: {r} = math.inf")
             self.put(d, f"elif {r} < {lo!r}: {r} = -math.inf")
         if t.kind == dsdl.PrimitiveType.KIND_FLOAT:
-            self.put(d, f"{r} = {({16: 'f16_bits', 32: '_f32_bits', 64: '_f64_bits'}[b])}({r})")
+            self.put(d, f"{r} = { ({16: 'f16_bits', 32: '_f32_bits', 64: '_f64_bits'}[b]) }({r})")
         elif t.kind != dsdl.PrimitiveType.KIND_BOOLEAN:
             self.put(d, f"{r} &= {(1 << b) - 1}")  # two's complement of a negative; truncation
         self.put(d, f"x = (x << {b}) | {_to_stream(r, b)}; n += {b}")
@@ -216,12 +216,21 @@ class _Emitter:
             if f.type.category == dsdl.Type.CATEGORY_VOID:
                 self.enc(f.type, "", False, d)
                 continue
-            default = "b''" if f.type.category == dsdl.Type.CATEGORY_ARRAY and f.type.mode else (
-                "()" if f.type.category == dsdl.Type.CATEGORY_ARRAY else (
-                    "{}" if f.type.category == dsdl.Type.CATEGORY_COMPOUND else "0"))
+            default = (
+                "b''"
+                if f.type.category == dsdl.Type.CATEGORY_ARRAY and f.type.mode
+                else (
+                    "()"
+                    if f.type.category == dsdl.Type.CATEGORY_ARRAY
+                    else ("{}" if f.type.category == dsdl.Type.CATEGORY_COMPOUND else "0")
+                )
+            )
             if f.type.category == dsdl.Type.CATEGORY_ARRAY and not f.type.mode:  # static: zeros
-                default = repr([0] * f.type.max_size) if f.type.value_type.category == dsdl.Type.CATEGORY_PRIMITIVE \
+                default = (
+                    repr([0] * f.type.max_size)
+                    if f.type.value_type.category == dsdl.Type.CATEGORY_PRIMITIVE
                     else repr([{}] * f.type.max_size)
+                )
             self.enc(f.type, f"{v}.get({f.name!r}, {default})", tao and k == last, d)
 
     # --- decode: ``x`` is the payload as one integer of ``L`` bits, ``p`` bits consumed ------------------------
@@ -254,8 +263,11 @@ class _Emitter:
     def _dec_array(self, t: Any, target: str, tao: bool, d: int) -> None:
         item = t.value_type
         a, e = self.var("a"), self.var("e")
-        is_bytes = item.category == dsdl.Type.CATEGORY_PRIMITIVE and item.bitlen == 8 \
+        is_bytes = (
+            item.category == dsdl.Type.CATEGORY_PRIMITIVE
+            and item.bitlen == 8
             and item.kind == dsdl.PrimitiveType.KIND_UNSIGNED_INT
+        )
         self.put(d, f"{a} = []")
         if t.mode == dsdl.ArrayType.MODE_STATIC:
             for k in range(t.max_size):
@@ -303,14 +315,26 @@ class _Emitter:
         self.put(d, f"{target} = {v}")
 
 
-_NAMESPACE = {"f16_bits": f16_bits, "f16_value": f16_value, "_f32_bits": _f32_bits, "_f32_value": _f32_value,
-              "_f64_bits": _f64_bits, "_f64_value": _f64_value, "math": math,
-              "_f16_of": _E16.unpack, "_u16": _U16.pack, "_f32_of": _F32.unpack, "_u32": _U32.pack,
-              "_f64_of": _F64.unpack, "_u64": _U64.pack}
+_NAMESPACE = {
+    "f16_bits": f16_bits,
+    "f16_value": f16_value,
+    "_f32_bits": _f32_bits,
+    "_f32_value": _f32_value,
+    "_f64_bits": _f64_bits,
+    "_f64_value": _f64_value,
+    "math": math,
+    "_f16_of": _E16.unpack,
+    "_u16": _U16.pack,
+    "_f32_of": _F32.unpack,
+    "_u32": _U32.pack,
+    "_f64_of": _F64.unpack,
+    "_u64": _U64.pack,
+}
 
 
-def _compile(fields: list[Any], union: bool, name: str) -> tuple[Callable[[dict[str, Any]], bytes],
-                                                                  Callable[[bytes | bytearray], dict[str, Any]], str]:
+def _compile(
+    fields: list[Any], union: bool, name: str
+) -> tuple[Callable[[dict[str, Any]], bytes], Callable[[bytes | bytearray], dict[str, Any]], str]:
     enc = _Emitter()
     enc.put(0, "def encode(value):")
     enc.put(1, "x = 0; n = 0")
@@ -381,8 +405,9 @@ def data_type(name: str) -> DataType:
         size = (max(t.get_max_bitlen_request(), t.get_max_bitlen_response()) + 7) // 8
         return DataType(name, t.default_dtid, signature, seed, True, None, req, resp, _constants(t), size)
     msg = Codec(name, *_compile(t.fields, t.union, short))
-    return DataType(name, t.default_dtid, signature, seed, False, msg, None, None, _constants(t),
-                    (t.get_max_bitlen() + 7) // 8)
+    return DataType(
+        name, t.default_dtid, signature, seed, False, msg, None, None, _constants(t), (t.get_max_bitlen() + 7) // 8
+    )
 
 
 def constants(name: str) -> dict[str, int | float]:

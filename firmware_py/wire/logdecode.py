@@ -49,9 +49,7 @@ def _field_value(value: Any) -> Any:
 
 def _fields(result: DecodeResult, frame: can.Message) -> dict[str, Any]:
     if isinstance(result, Accepted):
-        return {
-            f.name: _field_value(getattr(result.message, f.name)) for f in dataclasses.fields(result.message)
-        }
+        return {f.name: _field_value(getattr(result.message, f.name)) for f in dataclasses.fields(result.message)}
     if frame.is_extended_id or frame.is_remote_frame or frame.is_error_frame:
         return {}
     try:
@@ -81,10 +79,12 @@ class _DroneCan:
         header = transfer.Header.of(frame.arbitration_id)
         t = self.types.get((header.data_type_id, header.is_service))
         if t is None:
-            return DecodedFrame(float(frame.timestamp), frame.arbitration_id, None, {}, "EXTENDED_ID",
-                                bytes(frame.data))
-        name = t.name.rpartition(".")[2] + ("" if not header.is_service else ".Request" if header.request
-                                            else ".Response")
+            return DecodedFrame(
+                float(frame.timestamp), frame.arbitration_id, None, {}, "EXTENDED_ID", bytes(frame.data)
+            )
+        name = t.name.rpartition(".")[2] + (
+            "" if not header.is_service else ".Request" if header.request else ".Response"
+        )
         got = self.rx.feed(frame.arbitration_id, bytes(frame.data))
         fields: dict[str, Any] = {}
         if got is None:
@@ -94,8 +94,7 @@ class _DroneCan:
         else:
             codec = t.message if not header.is_service else t.request if header.request else t.response
             try:
-                fields = {"source": header.source, "transfer_id": got.transfer_id,
-                          **codec.decode(got.payload)}  # type: ignore[union-attr]
+                fields = {"source": header.source, "transfer_id": got.transfer_id, **codec.decode(got.payload)}  # type: ignore[union-attr]
                 verdict = "ok"
             except ValueError:
                 verdict = "MALFORMED"
@@ -146,9 +145,7 @@ def format_rows(rows: list[DecodedFrame]) -> str:
     lines = []
     for r in rows:
         fields = " ".join(f"{k}={_fmt_value(v)}" for k, v in r.fields.items())
-        lines.append(
-            f"{r.timestamp:17.6f}  {r.frame_id:03X}  {r.name or '?':<13} {r.verdict:<14} {fields}".rstrip()
-        )
+        lines.append(f"{r.timestamp:17.6f}  {r.frame_id:03X}  {r.name or '?':<13} {r.verdict:<14} {fields}".rstrip())
     counts: dict[str, int] = {}
     for r in rows:
         key = "ok" if r.verdict.startswith("ok") else r.verdict

@@ -95,7 +95,8 @@ class RudderCmd:
     """Controller -> the four rudder servos [deg]."""
 
     rudder_deg: tuple[float, float, float, float] = field(
-        metadata=signals("RUDDER_1", "RUDDER_2", "RUDDER_3", "RUDDER_4"))
+        metadata=signals("RUDDER_1", "RUDDER_2", "RUDDER_3", "RUDDER_4")
+    )
 
 
 @dataclass(frozen=True, slots=True)

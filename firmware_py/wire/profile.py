@@ -75,7 +75,7 @@ class ActuatorCommander:
         self._type = dsdl.data_type(ARRAY_COMMAND)
         self._can_id = transfer.message_id(self.priority, self._type.data_type_id, self.node_id)
         self._code = COMMAND_TYPES[self.command_type]
-        self._scale = (1.0 / self.full_deflection_deg if self.command_type == "unitless" else math.pi / 180.0)
+        self._scale = 1.0 / self.full_deflection_deg if self.command_type == "unitless" else math.pi / 180.0
 
     @property
     def can_id(self) -> int:
@@ -87,9 +87,14 @@ class ActuatorCommander:
 
     def frames(self, cmd: RudderCmd) -> list[bytes]:
         """The frames (data bytes, all with ``can_id``) of the next ArrayCommand; advances the transfer id."""
-        payload = self._type.message.encode({"commands": [  # type: ignore[union-attr]
-            {"actuator_id": a, "command_type": self._code, "command_value": d * self._scale}
-            for a, d in zip(self.actuator_ids, cmd.rudder_deg, strict=True)]})
+        payload = self._type.message.encode(
+            {
+                "commands": [  # type: ignore[union-attr]
+                    {"actuator_id": a, "command_type": self._code, "command_value": d * self._scale}
+                    for a, d in zip(self.actuator_ids, cmd.rudder_deg, strict=True)
+                ]
+            }
+        )
         out = transfer.frames(payload, self.transfer_id, self._type.crc_seed)
         self.transfer_id = (self.transfer_id + 1) % transfer.TRANSFER_ID_MODULO
         return out
@@ -163,8 +168,11 @@ class AttitudeReceiver:
         if got is None:
             return None
         if isinstance(got, transfer.Dropped):
-            reason = RejectReason.CRC_MISMATCH if got.fault is transfer.TransferFault.CRC_MISMATCH \
+            reason = (
+                RejectReason.CRC_MISMATCH
+                if got.fault is transfer.TransferFault.CRC_MISMATCH
                 else RejectReason.MALFORMED
+            )
             return self._refuse(reason, can_id, f"ahrs.Solution transfer: {got.fault.value}")
         sequence = self._sequences.get(source) or self._sequences.setdefault(source, _Sequence())
         problem, lost = sequence.check(got.transfer_id)
@@ -180,14 +188,20 @@ class AttitudeReceiver:
             return self._refuse(RejectReason.NOT_FINITE, can_id, "ahrs.Solution: not finite")
         norm = math.sqrt(x * x + y * y + z * z + w * w)
         if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-            return self._refuse(RejectReason.OUT_OF_RANGE, can_id, f"ahrs.Solution: |q| = {norm:.4f}, not a unit "
-                                f"quaternion (tolerance {QUATERNION_NORM_TOLERANCE})")
+            return self._refuse(
+                RejectReason.OUT_OF_RANGE,
+                can_id,
+                f"ahrs.Solution: |q| = {norm:.4f}, not a unit quaternion (tolerance {QUATERNION_NORM_TOLERANCE})",
+            )
         yaw = quaternion_yaw_deg(x, y, z, w)
         if self._yaw_deg is not None:  # unwrap: the nearest turn to the last accepted yaw
             yaw = self._yaw_deg + (yaw - self._yaw_deg + 180.0) % 360.0 - 180.0
         if not _YAW_RANGE[0] <= yaw <= _YAW_RANGE[1] or not _YAW_RATE_RANGE[0] <= rate_deg_s <= _YAW_RATE_RANGE[1]:
-            return self._refuse(RejectReason.OUT_OF_RANGE, can_id, f"ahrs.Solution: yaw {yaw:.3f} deg or rate "
-                                f"{rate_deg_s:.3f} deg/s outside the YAW_FEEDBACK ranges")
+            return self._refuse(
+                RejectReason.OUT_OF_RANGE,
+                can_id,
+                f"ahrs.Solution: yaw {yaw:.3f} deg or rate {rate_deg_s:.3f} deg/s outside the YAW_FEEDBACK ranges",
+            )
         self._yaw_deg = yaw
         self.transfers += 1
         self.lost += lost
@@ -232,26 +246,44 @@ class ServoStatusReceiver:
 # --- the plant's side of the links ------------------------------------------------------------------------
 
 
-def servo_status(node_id: int, actuator_id: int, position_deg: float, transfer_id: int,
-                 priority: int = transfer.PRIORITY_MEDIUM) -> tuple[int, list[bytes]]:
+def servo_status(
+    node_id: int, actuator_id: int, position_deg: float, transfer_id: int, priority: int = transfer.PRIORITY_MEDIUM
+) -> tuple[int, list[bytes]]:
     """(identifier, frames) of one servo's ``actuator.Status`` (position in rad; force, speed unknown: NaN)."""
     _check_node_id(node_id, "servo")
     t = dsdl.data_type(ACTUATOR_STATUS)
-    payload = t.message.encode({"actuator_id": actuator_id, "position": math.radians(position_deg),  # type: ignore
-                                "force": math.nan, "speed": math.nan,
-                                "power_rating_pct": t.constants["POWER_RATING_PCT_UNKNOWN"]})
+    payload = t.message.encode(
+        {
+            "actuator_id": actuator_id,
+            "position": math.radians(position_deg),  # type: ignore
+            "force": math.nan,
+            "speed": math.nan,
+            "power_rating_pct": t.constants["POWER_RATING_PCT_UNKNOWN"],
+        }
+    )
     return transfer.message_id(priority, t.data_type_id, node_id), transfer.frames(payload, transfer_id, t.crc_seed)
 
 
-def ahrs_solution(node_id: int, yaw_deg: float, yaw_rate_deg_s: float, transfer_id: int, timestamp_us: int = 0,
-                  priority: int = transfer.PRIORITY_HIGH) -> tuple[int, list[bytes]]:
+def ahrs_solution(
+    node_id: int,
+    yaw_deg: float,
+    yaw_rate_deg_s: float,
+    transfer_id: int,
+    timestamp_us: int = 0,
+    priority: int = transfer.PRIORITY_HIGH,
+) -> tuple[int, list[bytes]]:
     """(identifier, frames) of the AHRS node's ``ahrs.Solution`` for a yaw-only attitude (no covariances)."""
     _check_node_id(node_id, "AHRS")
     t = dsdl.data_type(AHRS_SOLUTION)
     half = math.radians(yaw_deg) / 2.0
-    payload = t.message.encode({  # type: ignore[union-attr]
-        "timestamp": {"usec": timestamp_us}, "orientation_xyzw": [0.0, 0.0, math.sin(half), math.cos(half)],
-        "angular_velocity": [0.0, 0.0, math.radians(yaw_rate_deg_s)], "linear_acceleration": [0.0, 0.0, 0.0]})
+    payload = t.message.encode(
+        {  # type: ignore[union-attr]
+            "timestamp": {"usec": timestamp_us},
+            "orientation_xyzw": [0.0, 0.0, math.sin(half), math.cos(half)],
+            "angular_velocity": [0.0, 0.0, math.radians(yaw_rate_deg_s)],
+            "linear_acceleration": [0.0, 0.0, 0.0],
+        }
+    )
     return transfer.message_id(priority, t.data_type_id, node_id), transfer.frames(payload, transfer_id, t.crc_seed)
 
 
@@ -323,8 +355,7 @@ class DroneCanLink:
         self.commands_sent = self.commands_held = self.commands_received = self.commands_rejected = 0
         if role == PLANT and s.attitude:
             _check_node_id(s.ahrs_node_id, "AHRS")
-        self.node = NodeServices(s.node_id, s.node_status_every, s.unique_id, s.version) if role == CONTROLLER \
-            else None
+        self.node = NodeServices(s.node_id, s.node_status_every, s.unique_id, s.version) if role == CONTROLLER else None
 
     # -- out ----------------------------------------------------------------------------------------------------
     def frames(self, msg: object) -> list[tuple[int, bytes]] | None:
@@ -388,8 +419,11 @@ class DroneCanLink:
             return None
         if isinstance(got, transfer.Dropped):
             self.commands_rejected += 1
-            reason = RejectReason.CRC_MISMATCH if got.fault is transfer.TransferFault.CRC_MISMATCH \
+            reason = (
+                RejectReason.CRC_MISMATCH
+                if got.fault is transfer.TransferFault.CRC_MISMATCH
                 else RejectReason.MALFORMED
+            )
             return Rejected(reason, can_id, f"ArrayCommand transfer: {got.fault.value}")
         problem, lost = self._array_sequence.check(got.transfer_id)
         if problem is not None:
@@ -414,8 +448,7 @@ class DroneCanLink:
         if self.role != PLANT or not self.settings.actuators or self._commands_seen % self.settings.status_every:
             return []
         out = []
-        for k, (actuator, position) in enumerate(zip(self.settings.actuator_ids, self._last_rudder_deg,
-                                                     strict=True)):
+        for k, (actuator, position) in enumerate(zip(self.settings.actuator_ids, self._last_rudder_deg, strict=True)):
             can_id, frames = servo_status(self.settings.servo_node_id + k, actuator, position, self._status_tid[k])
             self._status_tid[k] = (self._status_tid[k] + 1) % transfer.TRANSFER_ID_MODULO
             out += [(can_id, f) for f in frames]
@@ -429,14 +462,23 @@ def link_for(role: str, settings: Any, *, ahrs_node_id: int = 30, servo_node_id:
     rate applies in timer timing (every step answers in feedback timing)."""
     every = 1.0 if settings.timing == "feedback" else min(1.0, settings.actuator_rate_hz / settings.rate_hz)
     major, minor, *_ = [*(int(p) if p.isdigit() else 0 for p in _package_version().split(".")), 0, 0]
-    return DroneCanLink(role, LinkSettings(
-        actuators=settings.actuators == "dronecan", attitude=settings.attitude == "dronecan",
-        node_id=settings.node_id,
-        ahrs_node_id=settings.ahrs_node_id if role == CONTROLLER else (settings.ahrs_node_id or ahrs_node_id),
-        actuator_ids=settings.actuator_ids, command_type=settings.command_type,
-        full_deflection_deg=settings.rudder_limit_deg, actuator_every=every, servo_node_id=servo_node_id,
-        node_status_every=max(1, round(1000.0 / settings.status_period_ms)),
-        unique_id=unique_id(settings.node_id), version=(major, minor)))
+    return DroneCanLink(
+        role,
+        LinkSettings(
+            actuators=settings.actuators == "dronecan",
+            attitude=settings.attitude == "dronecan",
+            node_id=settings.node_id,
+            ahrs_node_id=settings.ahrs_node_id if role == CONTROLLER else (settings.ahrs_node_id or ahrs_node_id),
+            actuator_ids=settings.actuator_ids,
+            command_type=settings.command_type,
+            full_deflection_deg=settings.rudder_limit_deg,
+            actuator_every=every,
+            servo_node_id=servo_node_id,
+            node_status_every=max(1, round(1000.0 / settings.status_period_ms)),
+            unique_id=unique_id(settings.node_id),
+            version=(major, minor),
+        ),
+    )
 
 
 def _package_version() -> str:
@@ -487,8 +529,11 @@ class DroneCanObserver:
         if got is None:
             return name, None
         if isinstance(got, transfer.Dropped):
-            reason = RejectReason.CRC_MISMATCH if got.fault is transfer.TransferFault.CRC_MISMATCH \
+            reason = (
+                RejectReason.CRC_MISMATCH
+                if got.fault is transfer.TransferFault.CRC_MISMATCH
                 else RejectReason.MALFORMED
+            )
             return name, Rejected(reason, can_id, f"DroneCAN transfer: {got.fault.value}")
         if header.is_service or header.data_type_id != self._array.data_type_id:
             return name, None
@@ -497,8 +542,10 @@ class DroneCanObserver:
         except ValueError as exc:
             return name, Rejected(RejectReason.MALFORMED, can_id, str(exc))
         unitless = COMMAND_TYPES["unitless"]
-        rudders = tuple(c["command_value"] * (self.full_deflection_deg if c["command_type"] == unitless
-                                              else 180.0 / math.pi) for c in commands[:4])
+        rudders = tuple(
+            c["command_value"] * (self.full_deflection_deg if c["command_type"] == unitless else 180.0 / math.pi)
+            for c in commands[:4]
+        )
         if len(rudders) != 4:
             return name, Rejected(RejectReason.MALFORMED, can_id, f"ArrayCommand of {len(rudders)} commands")
         return name, Accepted(RudderCmd(rudders), 0, can_id)  # type: ignore[arg-type]
@@ -536,16 +583,26 @@ class NodeServices:
         self._rx = transfer.Reassembler({(self._info.data_type_id, True): self._info.crc_seed})
         self._statuses = 0
         self._tid = 0
-        self._last: dict[str, int] = {"uptime_sec": 0, "health": 0, "mode": 1, "sub_mode": 0,
-                                      "vendor_specific_status_code": 0}
+        self._last: dict[str, int] = {
+            "uptime_sec": 0,
+            "health": 0,
+            "mode": 1,
+            "sub_mode": 0,
+            "vendor_specific_status_code": 0,
+        }
         self.pending: list[tuple[int, bytes]] = []
         self.info_requests = 0
 
     def _node_status(self, state: int, faults: int) -> dict[str, int]:
         c = self._status.constants
         health, mode, sub_mode, vendor = node_health_mode(state, faults)
-        return {"uptime_sec": self._statuses // self.status_every, "health": int(c[health]), "mode": int(c[mode]),
-                "sub_mode": sub_mode, "vendor_specific_status_code": vendor}
+        return {
+            "uptime_sec": self._statuses // self.status_every,
+            "health": int(c[health]),
+            "mode": int(c[mode]),
+            "sub_mode": sub_mode,
+            "vendor_specific_status_code": vendor,
+        }
 
     def after_status(self, state: int, faults: int) -> list[tuple[int, bytes]]:
         """Called with every CTRL_STATUS sent: the NodeStatus frame when one is due."""
@@ -571,9 +628,15 @@ class NodeServices:
             return
         self.info_requests += 1
         major, minor = self.version
-        payload = self._info.response.encode({  # type: ignore[union-attr]
-            "status": self._last, "software_version": {"major": major, "minor": minor},
-            "hardware_version": {"unique_id": self.unique_id}, "name": NODE_NAME.encode()})
-        reply = transfer.service_id(got.header.priority, self._info.data_type_id, False, got.header.source,
-                                    self.node_id)
+        payload = self._info.response.encode(
+            {  # type: ignore[union-attr]
+                "status": self._last,
+                "software_version": {"major": major, "minor": minor},
+                "hardware_version": {"unique_id": self.unique_id},
+                "name": NODE_NAME.encode(),
+            }
+        )
+        reply = transfer.service_id(
+            got.header.priority, self._info.data_type_id, False, got.header.source, self.node_id
+        )
         self.pending += [(reply, f) for f in transfer.frames(payload, got.transfer_id, self._info.crc_seed)]

@@ -34,8 +34,14 @@ def message_id(priority: int, data_type_id: int, source: int) -> int:
 
 def service_id(priority: int, data_type_id: int, request: bool, dest: int, source: int) -> int:
     """The 29-bit identifier of a service request (``request``) or response from ``source`` to ``dest``."""
-    return ((priority & 0x1F) << 24 | (data_type_id & 0xFF) << 16 | int(request) << 15 | (dest & 0x7F) << 8
-            | 0x80 | (source & 0x7F))
+    return (
+        (priority & 0x1F) << 24
+        | (data_type_id & 0xFF) << 16
+        | int(request) << 15
+        | (dest & 0x7F) << 8
+        | 0x80
+        | (source & 0x7F)
+    )
 
 
 class Header(NamedTuple):  # built once per transfer received: a tuple, made in C
@@ -52,8 +58,9 @@ class Header(NamedTuple):  # built once per transfer received: a tuple, made in 
     def of(cls, can_id: int) -> Header:
         source = can_id & 0x7F
         if can_id & 0x80:
-            return cls((can_id >> 24) & 0x1F, (can_id >> 16) & 0xFF, True, bool(can_id & 0x8000), source,
-                       (can_id >> 8) & 0x7F)
+            return cls(
+                (can_id >> 24) & 0x1F, (can_id >> 16) & 0xFF, True, bool(can_id & 0x8000), source, (can_id >> 8) & 0x7F
+            )
         if source == 0:  # anonymous: only the type id's two low bits are on the wire
             return cls((can_id >> 24) & 0x1F, (can_id >> 8) & 0x3, False, False, 0, 0)
         return cls((can_id >> 24) & 0x1F, (can_id >> 8) & 0xFFFF, False, False, source, 0)
@@ -76,7 +83,7 @@ def frames(payload: bytes | bytearray, transfer_id: int, crc_seed: int) -> list[
     out, toggle, last = [], 0, len(data) - 1
     for k in range(0, len(data), FRAME_PAYLOAD):
         tail = (START if k == 0 else 0) | (END if k + FRAME_PAYLOAD > last else 0) | toggle | tid
-        out.append(data[k:k + FRAME_PAYLOAD] + bytes((tail,)))
+        out.append(data[k : k + FRAME_PAYLOAD] + bytes((tail,)))
         toggle ^= TOGGLE
     return out
 

@@ -13,7 +13,8 @@ HELP = "identify K, Q, P, the rudder lag, the feedback delay and the IMU noise f
 
 def add_subparser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "identify", help=HELP,
+        "identify",
+        help=HELP,
         description="Fit eq. (1) (psi'' = K delta + Q psi' + P psi, summed over the four rudders, delta the rudder "
         "command through the lag 1/(T_delta s + 1)) to the RUDDER_CMD sent and the YAW_FEEDBACK received in LOG "
         "(candump -L .log, .asc, .blf, .trc, .csv): output error with scipy.optimize.least_squares on the exact "
@@ -21,27 +22,58 @@ def add_subparser(subparsers: argparse._SubParsersAction) -> None:
         "IMU noise, and the variance accounted for of the predicted yaw rate on held-out blocks. The window: the "
         "excitation CTRL_STATUS reports (SYSID_ACTIVE, e.g. from duav hil --sysid ... --log run.log) and the "
         "tracking around it, or the whole log when it has no CTRL_STATUS. A log without an excitation, without "
-        "RUDDER_CMD or YAW_FEEDBACK, or too short is refused (exit 2) naming what is missing.")
+        "RUDDER_CMD or YAW_FEEDBACK, or too short is refused (exit 2) naming what is missing.",
+    )
     p.add_argument("log", nargs="?", metavar="LOG", help="the recording (not with --monte-carlo)")
-    p.add_argument("--rate-hz", type=number(0, 100000, low_open=True, unit="Hz"), metavar="HZ",
-                   help="sample rate (default: from PLANT_STATUS in lockstep, else from the feedback timestamps)")
-    p.add_argument("--max-delay", type=number(0, 100, integer=True), default=10, metavar="N",
-                   help="largest feedback delay searched [samples] (default: 10)")
-    p.add_argument("--json", action="store_true", help="print one JSON object: k, q, p, rudder_lag_s (each value "
-                   "and stderr), delay_samples, yaw_noise_deg, yaw_rate_noise_deg_s, validation, ...")
-    p.add_argument("--plot", metavar="DIR", help="write identify_output.png (measured against predicted yaw and "
-                   "yaw rate, held-out blocks shaded) and identify_frequency.png (the identified frequency response "
-                   "beside the one measured from the log) to DIR")
-    p.add_argument("--write-config", metavar="FILE.toml", help="write a controller configuration with the nominal "
-                   "model ([model]) and the smooth laws' design inputs ([smooth]) from the estimate (duav controller "
-                   "--check-config FILE checks it, --config FILE flies with it)")
-    p.add_argument("--monte-carlo", type=number(0, 10000, integer=True), metavar="N",
-                   help="instead of a log: the acceptance campaign on the simulator, the nominal realistic plant and N "
-                   "seeded true plants (K, Q, P x U[0.5, 1.5], T_delta in [0.5, 2] s, delay 0..3), each identified "
-                   "from a 20 s chirp while tracking, then tde-ismc-smooth configured from the estimate against the "
-                   "same law configured from the true plant on references (a) and (c)")
-    p.add_argument("--seed", type=number(0, 2**32 - 1, integer=True), default=0, metavar="S",
-                   help="seed of the drawn plants and their noise (default: 0)")
+    p.add_argument(
+        "--rate-hz",
+        type=number(0, 100000, low_open=True, unit="Hz"),
+        metavar="HZ",
+        help="sample rate (default: from PLANT_STATUS in lockstep, else from the feedback timestamps)",
+    )
+    p.add_argument(
+        "--max-delay",
+        type=number(0, 100, integer=True),
+        default=10,
+        metavar="N",
+        help="largest feedback delay searched [samples] (default: 10)",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print one JSON object: k, q, p, rudder_lag_s (each value "
+        "and stderr), delay_samples, yaw_noise_deg, yaw_rate_noise_deg_s, validation, ...",
+    )
+    p.add_argument(
+        "--plot",
+        metavar="DIR",
+        help="write identify_output.png (measured against predicted yaw and "
+        "yaw rate, held-out blocks shaded) and identify_frequency.png (the identified frequency response "
+        "beside the one measured from the log) to DIR",
+    )
+    p.add_argument(
+        "--write-config",
+        metavar="FILE.toml",
+        help="write a controller configuration with the nominal "
+        "model ([model]) and the smooth laws' design inputs ([smooth]) from the estimate (duav controller "
+        "--check-config FILE checks it, --config FILE flies with it)",
+    )
+    p.add_argument(
+        "--monte-carlo",
+        type=number(0, 10000, integer=True),
+        metavar="N",
+        help="instead of a log: the acceptance campaign on the simulator, the nominal realistic plant and N "
+        "seeded true plants (K, Q, P x U[0.5, 1.5], T_delta in [0.5, 2] s, delay 0..3), each identified "
+        "from a 20 s chirp while tracking, then tde-ismc-smooth configured from the estimate against the "
+        "same law configured from the true plant on references (a) and (c)",
+    )
+    p.add_argument(
+        "--seed",
+        type=number(0, 2**32 - 1, integer=True),
+        default=0,
+        metavar="S",
+        help="seed of the drawn plants and their noise (default: 0)",
+    )
     p.set_defaults(func=_do_identify)
 
 

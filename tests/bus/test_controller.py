@@ -57,8 +57,13 @@ class Rig:
         ch = f"test-ctrl-{next(_channels)}"
         self.clock = FakeClock()
         self.settings = config.build(**overrides)
-        self.node = ControllerNode(can.Bus(interface="virtual", channel=ch), self.settings,
-                                   autostart=autostart, clock=self.clock, sleep=self.clock.sleep)
+        self.node = ControllerNode(
+            can.Bus(interface="virtual", channel=ch),
+            self.settings,
+            autostart=autostart,
+            clock=self.clock,
+            sleep=self.clock.sleep,
+        )
         self.plant = can.Bus(interface="virtual", channel=ch)
         self.enc = Encoder()
         self.dec = Decoder()
@@ -267,8 +272,13 @@ def test_a_status_lost_to_the_bus_hands_its_faults_to_the_first_one_that_gets_th
 
     bus.send = maybe_send  # type: ignore[method-assign]
     clock = FakeClock()
-    node = ControllerNode(bus, config.build(bus_error_window_ms=5.0, feedback_timeout_ms=1000.0), autostart=True,
-                          clock=clock, sleep=clock.sleep)
+    node = ControllerNode(
+        bus,
+        config.build(bus_error_window_ms=5.0, feedback_timeout_ms=1000.0),
+        autostart=True,
+        clock=clock,
+        sleep=clock.sleep,
+    )
     every = node.core._status_every
     t = clock.t
     for k in range(1, 10 * every + 1):
@@ -417,6 +427,7 @@ def test_config_refuses_a_timeout_shorter_than_a_period() -> None:
 
 # --- issue 10: field hardening -----------------------------------------------------------------------------------
 
+
 def _saturate_low(r: Rig, law: Law = Law.TDE_ISMC) -> float:
     """Track a setpoint far below the yaw until the rudders sit at the deflection limit; return that command."""
     track(r, law)
@@ -474,8 +485,11 @@ def test_every_transition_is_logged_in_order(rig: Rig, caplog: pytest.LogCapture
     with caplog.at_level("INFO", logger="duav.controller"):
         track(rig)
     lines = [m for m in caplog.messages if m.startswith("state ")]
-    assert [m.split(" (")[0] for m in lines] == ["state BOOT -> DISARMED", "state DISARMED -> ARMED",
-                                               "state ARMED -> TRACKING"]
+    assert [m.split(" (")[0] for m in lines] == [
+        "state BOOT -> DISARMED",
+        "state DISARMED -> ARMED",
+        "state ARMED -> TRACKING",
+    ]
 
 
 def test_e2e_errors_on_frames_not_consumed_are_an_id_conflict_not_a_failsafe(rig: Rig) -> None:

@@ -35,13 +35,16 @@ def test_ready_watchdog_status_and_stopping_before_the_neutral_frame(tmp_path: P
     listener.setblocking(False)
     notifier = Notifier.from_environment({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "200000"})
     assert notifier.watchdog_interval_s == 0.1
-    node = ControllerNode(can.Bus(interface="virtual", channel="sdnotify-node"), config.build(), autostart=True,
-                          notifier=notifier)
+    node = ControllerNode(
+        can.Bus(interface="virtual", channel="sdnotify-node"), config.build(), autostart=True, notifier=notifier
+    )
     events: list[str] = []  # the order of what left the node: notifications and frames
     notify, send = notifier.notify, node.endpoint.send
     notifier.notify = lambda *a: (events.append(a[0]), notify(*a))[1]  # type: ignore[method-assign]
-    node.endpoint.send = lambda msgs, *a, **k: (events.extend(type(m).__name__ for m in msgs),  # type: ignore
-                                                send(msgs, *a, **k))[1]
+    node.endpoint.send = lambda msgs, *a, **k: (
+        events.extend(type(m).__name__ for m in msgs),  # type: ignore
+        send(msgs, *a, **k),
+    )[1]
     runner = threading.Thread(target=node.run, args=("timer",))
     runner.start()
     received: list[tuple[float, bytes]] = []

@@ -48,14 +48,21 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize(("sig", "timing"), [(signal.SIGTERM, "timer"), (signal.SIGHUP, "timer"),
-                                           (signal.SIGINT, "timer"), (signal.SIGTERM, "feedback")])
+@pytest.mark.parametrize(
+    ("sig", "timing"),
+    [(signal.SIGTERM, "timer"), (signal.SIGHUP, "timer"), (signal.SIGINT, "timer"), (signal.SIGTERM, "feedback")],
+)
 def test_stop_signal_sends_neutral_and_final_status(tmp_path: Path, sig: signal.Signals, timing: str) -> None:
     """SIGTERM (systemd, kill), SIGINT (Ctrl-C) and SIGHUP (issue 10 item 7: an ssh session dropping), in both
     timing modes: neutral rudders, then a final CTRL_STATUS that tells the state and the law it stopped in."""
     log = tmp_path / "run.log"
-    proc = subprocess.Popen([sys.executable, "-c", SCRIPT, str(log), timing], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[2])
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SCRIPT, str(log), timing],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+    )
     assert proc.stdout is not None
     assert proc.stdout.readline().strip() == "ready"
     time.sleep(1.0)

@@ -22,16 +22,34 @@ from tests.unit.test_dsdl_codec import _as_dict, _same
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.mark.parametrize(("reference", "law", "plant"), [("c", "tde-ismc", "paper"), ("d", "smc", "paper"),
-                                                        ("c", "tde-ismc-smooth", "realistic")])
-def test_lockstep_on_dronecan_equals_sim_wire_on_dronecan(tmp_path: Path, reference: str, law: str,
-                                                         plant: str) -> None:
-    result = run_hil(HilRun(interface="virtual", reference=reference, law=law, plant=plant, lockstep=True,
-                            duration_s=0.5, actuators="dronecan", attitude="dronecan", log=tmp_path / "run.log"))
+@pytest.mark.parametrize(
+    ("reference", "law", "plant"),
+    [("c", "tde-ismc", "paper"), ("d", "smc", "paper"), ("c", "tde-ismc-smooth", "realistic")],
+)
+def test_lockstep_on_dronecan_equals_sim_wire_on_dronecan(tmp_path: Path, reference: str, law: str, plant: str) -> None:
+    result = run_hil(
+        HilRun(
+            interface="virtual",
+            reference=reference,
+            law=law,
+            plant=plant,
+            lockstep=True,
+            duration_s=0.5,
+            actuators="dronecan",
+            attitude="dronecan",
+            log=tmp_path / "run.log",
+        )
+    )
     report = result.report
     params = plant_params(plant)
-    rec = simulate(law, [reference], params, sim_settings(params, actuators="dronecan", attitude="dronecan"),
-                   duration_s=0.5, wire=True)[0]
+    rec = simulate(
+        law,
+        [reference],
+        params,
+        sim_settings(params, actuators="dronecan", attitude="dronecan"),
+        duration_s=0.5,
+        wire=True,
+    )[0]
     m = rec.metrics("measured")
     assert report.samples == len(rec.t_s) == 500
     assert report.rmse == pytest.approx(m.rmse, rel=1e-9)
@@ -50,8 +68,18 @@ def test_every_dronecan_frame_of_a_run_is_read_alike_by_the_dronecan_package(tmp
     """Over a recorded lockstep run: the package's TransferManager assembles the same transfers from the frames as
     this project's receiver, its Transfer.from_frames accepts each (CRC, toggle, transfer id) and its DSDL code
     decodes every payload to the values the generated codec decodes."""
-    run_hil(HilRun(interface="virtual", reference="c", law="tde-ismc", lockstep=True, duration_s=0.3,
-                   actuators="dronecan", attitude="dronecan", log=tmp_path / "run.log"))
+    run_hil(
+        HilRun(
+            interface="virtual",
+            reference="c",
+            law="tde-ismc",
+            lockstep=True,
+            duration_s=0.3,
+            actuators="dronecan",
+            attitude="dronecan",
+            log=tmp_path / "run.log",
+        )
+    )
     types = dsdl.profile()
     ours_rx = transfer.Reassembler({(t.data_type_id, t.is_service): t.crc_seed for t in types.values()})
     by_id = {(t.data_type_id, t.is_service): t for t in types.values()}
@@ -71,7 +99,10 @@ def test_every_dronecan_frame_of_a_run_is_read_alike_by_the_dronecan_package(tmp
             got.from_frames(theirs)
             t = by_id[(ours.header.data_type_id, ours.header.is_service)]
             assert (got.data_type_id, got.source_node_id, got.transfer_id) == (
-                t.data_type_id, ours.header.source, ours.transfer_id)
+                t.data_type_id,
+                ours.header.source,
+                ours.transfer_id,
+            )
             fields = got.payload._type.fields
             assert _same(_as_dict(got.payload, fields)) == _same(t.message.decode(ours.payload))  # type: ignore
             kinds[t.name] = kinds.get(t.name, 0) + 1
@@ -82,10 +113,25 @@ def test_every_dronecan_frame_of_a_run_is_read_alike_by_the_dronecan_package(tmp
 
 
 def test_the_metrics_of_a_dronecan_recording_are_read_from_its_29_bit_frames(tmp_path: Path) -> None:
-    run_hil(HilRun(interface="virtual", reference="c", law="tde-ismc", lockstep=True, duration_s=0.2,
-                   actuators="dronecan", attitude="dronecan", log=tmp_path / "run.asc"))
-    out = subprocess.run([sys.executable, "-m", "duav", "metrics", str(tmp_path / "run.asc"), "--json"],
-                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    run_hil(
+        HilRun(
+            interface="virtual",
+            reference="c",
+            law="tde-ismc",
+            lockstep=True,
+            duration_s=0.2,
+            actuators="dronecan",
+            attitude="dronecan",
+            log=tmp_path / "run.asc",
+        )
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "duav", "metrics", str(tmp_path / "run.asc"), "--json"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     import json
 
@@ -94,18 +140,20 @@ def test_the_metrics_of_a_dronecan_recording_are_read_from_its_29_bit_frames(tmp
 
 
 def _duav(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "duav", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=120)
+    return subprocess.run([sys.executable, "-m", "duav", *args], capture_output=True, text=True, cwd=ROOT, timeout=120)
 
 
-@pytest.mark.parametrize(("args", "names"), [
-    (("controller", "--actuators", "canopen"), ("actuators", "dbc, dronecan")),
-    (("controller", "--attitude", "uavcan"), ("attitude", "dbc, dronecan")),
-    (("controller", "--node-id", "0"), ("node_id", "[1, 127]")),
-    (("controller", "--node-id", "128"), ("node_id", "[1, 127]")),
-    (("plant", "--actuators", "x"), ("actuators",)),
-    (("hil", "--attitude", "x"), ("attitude",)),
-])
+@pytest.mark.parametrize(
+    ("args", "names"),
+    [
+        (("controller", "--actuators", "canopen"), ("actuators", "dbc, dronecan")),
+        (("controller", "--attitude", "uavcan"), ("attitude", "dbc, dronecan")),
+        (("controller", "--node-id", "0"), ("node_id", "[1, 127]")),
+        (("controller", "--node-id", "128"), ("node_id", "[1, 127]")),
+        (("plant", "--actuators", "x"), ("actuators",)),
+        (("hil", "--attitude", "x"), ("attitude",)),
+    ],
+)
 def test_bad_profile_input_is_one_line_and_exit_2(args: tuple[str, ...], names: tuple[str, ...]) -> None:
     proc = _duav(*args)
     assert proc.returncode == 2, proc.stderr
@@ -117,7 +165,7 @@ def test_bad_profile_input_is_one_line_and_exit_2(args: tuple[str, ...], names: 
 
 def test_two_actuators_with_one_id_are_refused(tmp_path: Path) -> None:
     toml = tmp_path / "c.toml"
-    toml.write_text("[wire]\nactuators = \"dronecan\"\n[dronecan]\nactuator_id_1 = 5\nactuator_id_3 = 5\n")
+    toml.write_text('[wire]\nactuators = "dronecan"\n[dronecan]\nactuator_id_1 = 5\nactuator_id_3 = 5\n')
     proc = _duav("controller", "--check-config", str(toml))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     errors = [line for line in proc.stderr.splitlines() if "error" in line]

@@ -24,8 +24,9 @@ TOLERANCE = {"k": 0.03, "q": 0.15, "p": 0.15, "rudder_lag_s": 0.05}
 
 
 def duav(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
-    out = subprocess.run([sys.executable, "-m", "duav", *args], capture_output=True, text=True, cwd=ROOT,
-                         timeout=timeout)
+    out = subprocess.run(
+        [sys.executable, "-m", "duav", *args], capture_output=True, text=True, cwd=ROOT, timeout=timeout
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     return out
 
@@ -33,8 +34,25 @@ def duav(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     log = tmp_path_factory.mktemp("identify-hil") / "run.log"
-    duav("hil", "--interface", "virtual", "--lockstep", "--law", "tde-ismc-smooth", "--plant", "realistic",
-         "--reference", "c", "--duration", "22", "--sysid", SYSID, "--log", str(log), "--json")
+    duav(
+        "hil",
+        "--interface",
+        "virtual",
+        "--lockstep",
+        "--law",
+        "tde-ismc-smooth",
+        "--plant",
+        "realistic",
+        "--reference",
+        "c",
+        "--duration",
+        "22",
+        "--sysid",
+        SYSID,
+        "--log",
+        str(log),
+        "--json",
+    )
     return log
 
 
@@ -94,11 +112,31 @@ def test_the_controller_flies_the_configuration_written_from_the_recording(recor
     runs = {}
     for name, extra in (("identified", ["--config", str(written)]), ("default", [])):
         log = tmp_path / f"{name}.log"
-        runs[name] = json.loads(duav("hil", "--interface", "virtual", "--lockstep", "--law", "tde-ismc-smooth",
-                                     "--plant", "realistic", "--reference", "c", "--duration", "5", "--log", str(log),
-                                     "--json", *extra).stdout)
-        runs[name]["commands"] = [r.message.rudder_deg[0] for r in map(Decoder().decode_can, CanLog(log))
-                                  if isinstance(r, Accepted) and isinstance(r.message, RudderCmd)]
+        runs[name] = json.loads(
+            duav(
+                "hil",
+                "--interface",
+                "virtual",
+                "--lockstep",
+                "--law",
+                "tde-ismc-smooth",
+                "--plant",
+                "realistic",
+                "--reference",
+                "c",
+                "--duration",
+                "5",
+                "--log",
+                str(log),
+                "--json",
+                *extra,
+            ).stdout
+        )
+        runs[name]["commands"] = [
+            r.message.rudder_deg[0]
+            for r in map(Decoder().decode_can, CanLog(log))
+            if isinstance(r, Accepted) and isinstance(r.message, RudderCmd)
+        ]
     identified, default = runs["identified"], runs["default"]
     assert "TRACKING" in identified["controller_states"] and identified["samples"] == 5000
     # it tracks as well as the nominal plant's

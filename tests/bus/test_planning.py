@@ -35,6 +35,7 @@ def qp_threads(monkeypatch: pytest.MonkeyPatch) -> list[int]:
         def recorded(self, *args, _original=original, **kwargs):  # type: ignore[no-untyped-def]
             seen.append(threading.get_ident())
             return _original(self, *args, **kwargs)
+
         monkeypatch.setattr(plan.Planner, name, recorded)
     reference_plans.cache_clear()  # made anew here, not taken from another test's cache
     yield seen
@@ -112,6 +113,7 @@ def test_in_lockstep_a_plan_is_taken_up_exactly_at_its_due_tick(qp_threads: list
     def slow_plan(request):  # type: ignore[no-untyped-def]
         slow.wait(0.3)  # slower than the 5 ms latency
         return make_plans(request)
+
     planner = PlanService(slow_plan, executor=lambda: concurrent.futures.ThreadPoolExecutor(1))
     f = Flight("plan-lockstep", planner, plan_latency_s=0.005, timing="feedback")
     f.cmd(Reference.D)
@@ -157,6 +159,7 @@ def test_the_default_planner_is_a_worker_process() -> None:
 def test_a_failed_plan_leaves_the_smooth_loops_and_is_not_waited_for_again() -> None:
     def failing(request):  # type: ignore[no-untyped-def]
         raise RuntimeError("no solution")
+
     planner = PlanService(failing, executor=lambda: concurrent.futures.ThreadPoolExecutor(1))
     f = Flight("plan-failed", planner, plan_latency_s=0.002, timing="feedback")
     f.cmd(Reference.A)

@@ -29,7 +29,7 @@ from hil.plant import plant_params
 from hil.plant_core import PlantCore
 from hil.plant_node import ARM_CTRL_CMD_EVERY, PlantNode
 
-DT = 2 ** -10
+DT = 2**-10
 _channels = itertools.count()
 
 
@@ -62,8 +62,16 @@ def received(bus: can.BusABC) -> list[object]:
 
 def rig(duration_s: float, *, lockstep: bool = False, faults: list[str] | None = None, **node_kw: object):
     ch = f"test-plant-{next(_channels)}"
-    core = PlantCore(plant_params("paper"), "c", Law.SMC, dt_s=DT, lockstep=lockstep, duration_s=duration_s,
-                     faults=parse(faults or []), setpoint_every=2)
+    core = PlantCore(
+        plant_params("paper"),
+        "c",
+        Law.SMC,
+        dt_s=DT,
+        lockstep=lockstep,
+        duration_s=duration_s,
+        faults=parse(faults or []),
+        setpoint_every=2,
+    )
     node = PlantNode(can.Bus(interface="virtual", channel=ch), core, **node_kw)  # type: ignore[arg-type]
     return node, can.Bus(interface="virtual", channel=ch)
 

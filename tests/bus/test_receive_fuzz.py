@@ -65,8 +65,12 @@ def _frames(rng: random.Random) -> list[can.Message]:
             length = rng.randrange(9)
             fid = rng.choice(ids) if rng.random() < 0.5 else rng.randrange(0x800)
             data = bytes(rng.randrange(256) for _ in range(length))
-            frame = can.Message(arbitration_id=fid, data=data, is_extended_id=False,
-                                dlc=rng.randrange(16) if rng.random() < 0.2 else None)
+            frame = can.Message(
+                arbitration_id=fid,
+                data=data,
+                is_extended_id=False,
+                dlc=rng.randrange(16) if rng.random() < 0.2 else None,
+            )
         elif pick < 0.8:
             frame = can.Message(arbitration_id=rng.randrange(1 << 29), data=bytes(8), is_extended_id=True)
         elif pick < 0.85:
@@ -74,8 +78,12 @@ def _frames(rng: random.Random) -> list[can.Message]:
         elif pick < 0.9:
             frame = can.Message(arbitration_id=rng.choice([0x040, 0x004, 0x020]), is_error_frame=True, data=bytes(8))
         elif pick < 0.95:
-            frame = can.Message(arbitration_id=rng.choice(ids), data=bytes(rng.randrange(256) for _ in range(16)),
-                                is_fd=True, is_extended_id=False)
+            frame = can.Message(
+                arbitration_id=rng.choice(ids),
+                data=bytes(rng.randrange(256) for _ in range(16)),
+                is_fd=True,
+                is_extended_id=False,
+            )
         else:  # a counter jump: a valid frame after skipping some
             for _ in range(rng.randrange(2, 15)):
                 _valid(rng, enc)
@@ -108,8 +116,19 @@ def test_every_frame_is_accepted_or_rejected_with_a_reason(capsys) -> None:  # t
     finally:
         node.endpoint.close()
     assert sum(verdicts.values()) == N_FRAMES
-    for reason in ("accepted", "CRC_MISMATCH", "STALE_COUNTER", "COUNTER_JUMP", "UNKNOWN_ID", "WRONG_LENGTH",
-                   "EXTENDED_ID", "REMOTE_FRAME", "ERROR_FRAME", "FD_FRAME", "OUT_OF_RANGE"):
+    for reason in (
+        "accepted",
+        "CRC_MISMATCH",
+        "STALE_COUNTER",
+        "COUNTER_JUMP",
+        "UNKNOWN_ID",
+        "WRONG_LENGTH",
+        "EXTENDED_ID",
+        "REMOTE_FRAME",
+        "ERROR_FRAME",
+        "FD_FRAME",
+        "OUT_OF_RANGE",
+    ):
         assert verdicts[reason] > 0, (reason, verdicts)
     assert node.core.id_conflicts > 0 and own
     with capsys.disabled():

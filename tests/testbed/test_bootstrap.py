@@ -20,10 +20,16 @@ def test_tally_reads_the_closing_line_of_a_real_pytest_run(tmp_path: Path) -> No
         "def test_b(): pass\n"
         "def test_c(): assert False\n"
         "@pytest.mark.skip(reason='x')\n"
-        "def test_d(): pass\n")
+        "def test_d(): pass\n"
+    )
     for quiet in ([], ["-q"]):
-        out = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", *quiet, str(tmp_path)],
-                             capture_output=True, text=True, cwd=tmp_path, timeout=120)
+        out = subprocess.run(
+            [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", *quiet, str(tmp_path)],
+            capture_output=True,
+            text=True,
+            cwd=tmp_path,
+            timeout=120,
+        )
         counts = [c for line in out.stdout.splitlines() if (c := tally(line)) is not None]
         assert counts == [{"passed": 2, "failed": 1, "skipped": 1}], out.stdout[-1500:]
 
@@ -31,10 +37,17 @@ def test_tally_reads_the_closing_line_of_a_real_pytest_run(tmp_path: Path) -> No
 def test_run_pytest_streams_and_counts(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     (tmp_path / "test_one.py").write_text("def test_a(): pass\n")
     seen: dict = {}
-    code, counts = run_pytest([sys.executable, "-c", "print('[vcan_runner] qemu guest booted in 14.5 s, real time at "
-                               "50 Hz; running the command in the guest');"
-                               "import pytest, sys; sys.exit(pytest.main(['-q', '-p', 'no:cacheprovider', "
-                               f"{str(tmp_path)!r}]))"], seen)
+    code, counts = run_pytest(
+        [
+            sys.executable,
+            "-c",
+            "print('[vcan_runner] qemu guest booted in 14.5 s, real time at "
+            "50 Hz; running the command in the guest');"
+            "import pytest, sys; sys.exit(pytest.main(['-q', '-p', 'no:cacheprovider', "
+            f"{str(tmp_path)!r}]))",
+        ],
+        seen,
+    )
     assert code == 0 and counts == {"passed": 1} and seen == {"guest": "qemu", "vm_boot_s": 14.5, "realtime_hz": 50.0}
     assert "1 passed" in capsys.readouterr().out  # streamed through
 
@@ -45,26 +58,51 @@ def test_other_lines_are_not_counted(line: str) -> None:
 
 
 def test_phase_line() -> None:
-    uml = {"install_s": 12.2, "host_tests_s": 80.4, "guest": "uml", "vm_boot_s": 2.4, "realtime_hz": 100.0,
-           "vcan_phase_s": 150.0}
+    uml = {
+        "install_s": 12.2,
+        "host_tests_s": 80.4,
+        "guest": "uml",
+        "vm_boot_s": 2.4,
+        "realtime_hz": 100.0,
+        "vcan_phase_s": 150.0,
+    }
     assert phase_line(uml) == (
-        "phases: install 12 s, host tests 80 s, uml guest boot 2 s, vcan tests 148 s at 100 Hz real time")
+        "phases: install 12 s, host tests 80 s, uml guest boot 2 s, vcan tests 148 s at 100 Hz real time"
+    )
     assert "guest boot - (vcan0 native), vcan tests 100 s at 1000 Hz" in phase_line(
-        {"vcan_phase_s": 100.0, "guest": "native", "realtime_hz": 1000.0})
-    with_systemd = {"install_s": 4, "host_tests_s": 123, "systemd_s": 401.4, "guest": "qemu", "vm_boot_s": 16,
-                    "realtime_hz": 50.0, "vcan_phase_s": 230}
+        {"vcan_phase_s": 100.0, "guest": "native", "realtime_hz": 1000.0}
+    )
+    with_systemd = {
+        "install_s": 4,
+        "host_tests_s": 123,
+        "systemd_s": 401.4,
+        "guest": "qemu",
+        "vm_boot_s": 16,
+        "realtime_hz": 50.0,
+        "vcan_phase_s": 230,
+    }
     assert phase_line(with_systemd) == (
         "phases: install 4 s, host tests 123 s, systemd 401 s, qemu guest boot 16 s, vcan tests 214 s at 50 Hz real "
-        "time")
+        "time"
+    )
     assert "systemd 401 s (beside the host tests), qemu guest boot" in phase_line(
-        {**with_systemd, "systemd_beside": 1.0})
+        {**with_systemd, "systemd_beside": 1.0}
+    )
 
 
-@pytest.mark.parametrize(("line", "seen"), [
-    ("[vcan_runner] uml guest booted in 2.4 s, real time at 100 Hz; running the command in the guest",
-     {"guest": "uml", "vm_boot_s": 2.4, "realtime_hz": 100.0}),
-    ("[vcan_runner] vcan0 is native, real time at 1000 Hz; running in /w", {"guest": "native", "realtime_hz": 1000.0}),
-])
+@pytest.mark.parametrize(
+    ("line", "seen"),
+    [
+        (
+            "[vcan_runner] uml guest booted in 2.4 s, real time at 100 Hz; running the command in the guest",
+            {"guest": "uml", "vm_boot_s": 2.4, "realtime_hz": 100.0},
+        ),
+        (
+            "[vcan_runner] vcan0 is native, real time at 1000 Hz; running in /w",
+            {"guest": "native", "realtime_hz": 1000.0},
+        ),
+    ],
+)
 def test_run_pytest_reads_where_vcan0_came_from(line: str, seen: dict, capsys: pytest.CaptureFixture[str]) -> None:
     """The runner's own log line gives the phase line its guest, boot time and rate (one source: the runner)."""
     got: dict = {}
@@ -77,8 +115,14 @@ def test_a_command_beside_the_host_tests_is_counted_and_timed(capsys: pytest.Cap
     run's, not the wait for it."""
     from testbed.bootstrap import Beside
 
-    beside = Beside([sys.executable, "-c", "import time; print('[systemd] PASSED x: y'); time.sleep(0.3); "
-                     "print('7 passed, 1 failed in 0.3s'); raise SystemExit(1)"])
+    beside = Beside(
+        [
+            sys.executable,
+            "-c",
+            "import time; print('[systemd] PASSED x: y'); time.sleep(0.3); "
+            "print('7 passed, 1 failed in 0.3s'); raise SystemExit(1)",
+        ]
+    )
     assert capsys.readouterr().out == ""
     beside.waiter.join()  # it has ended ...
     time.sleep(0.2)  # ... and is collected later: the time stays its own run's
@@ -101,8 +145,11 @@ def test_the_lock_pins_every_dependency_of_the_project() -> None:
     assert set(ALL_EXTRAS.split(",")) == set(extras)
     wanted = [*project["dependencies"], *(d for ds in extras.values() for d in ds)]
     names = {_re.split(r"[<>=!~\[ ;]", d, maxsplit=1)[0].lower().replace("_", "-") for d in wanted} - {"duav"}
-    pins = {line.split("==")[0].lower().replace("_", "-"): line.split("==")[1]
-            for line in CONSTRAINTS.read_text().splitlines() if "==" in line and not line.startswith("#")}
+    pins = {
+        line.split("==")[0].lower().replace("_", "-"): line.split("==")[1]
+        for line in CONSTRAINTS.read_text().splitlines()
+        if "==" in line and not line.startswith("#")
+    }
     assert names <= set(pins), names - set(pins)
     assert all(_re.fullmatch(r"[\w.+!-]+", v) for v in pins.values())
 

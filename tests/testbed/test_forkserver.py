@@ -59,12 +59,14 @@ def cold(tail: list[str], *, input: bytes | None = None, **kwargs: Any) -> subpr
     return subprocess.run([PY, *tail], input=input, stdin=stdin, capture_output=True, timeout=60, **kwargs)
 
 
-def forked(handle: ServerHandle, tail: list[str], *, input: bytes | None = None,
-           **kwargs: Any) -> subprocess.CompletedProcess[bytes]:
+def forked(
+    handle: ServerHandle, tail: list[str], *, input: bytes | None = None, **kwargs: Any
+) -> subprocess.CompletedProcess[bytes]:
     """Like ``cold`` but always through ``handle`` (``spawn`` raises rather than fall back)."""
     stdin = subprocess.DEVNULL if input is None else PIPE
-    with forkserver.spawn([PY, *tail], socket_path=handle.socket_path, stdin=stdin, stdout=PIPE, stderr=PIPE,
-                          **kwargs) as proc:
+    with forkserver.spawn(
+        [PY, *tail], socket_path=handle.socket_path, stdin=stdin, stdout=PIPE, stderr=PIPE, **kwargs
+    ) as proc:
         out, err = proc.communicate(input, timeout=60)
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
@@ -72,8 +74,9 @@ def forked(handle: ServerHandle, tail: list[str], *, input: bytes | None = None,
 def ready_child(handle: ServerHandle, body: str, **kwargs: Any) -> ForkedProcess:
     """A forked child that prints "ready" once its set-up (``body``'s first part) is done, then sleeps."""
     code = f"{body}\nprint('ready', flush=True)\nimport time\ntime.sleep(60)"
-    proc = forkserver.spawn([PY, "-c", code], socket_path=handle.socket_path, stdout=PIPE, stderr=PIPE, text=True,
-                            **kwargs)
+    proc = forkserver.spawn(
+        [PY, "-c", code], socket_path=handle.socket_path, stdout=PIPE, stderr=PIPE, text=True, **kwargs
+    )
     assert proc.stdout is not None and proc.stdout.readline() == "ready\n"
     return proc
 
@@ -160,17 +163,41 @@ CASES: list[tuple[str, list[str], int | None, Callable[[Path], None] | None, boo
     ("keyboard-interrupt", ["-c", "raise KeyboardInterrupt"], -signal.SIGINT, None, False, None),
     ("keyboard-interrupt-m", ["-m", "probe_ki"], -signal.SIGINT, _probe_ki, True, None),
     ("del-at-exit", ["-c", DEL_AT_EXIT], 0, None, False, None),
-    ("excepthook", ["-c", "import sys\nsys.excepthook = lambda t, v, tb: print('hook', t.__name__)\nraise OSError"],
-     1, None, False, None),
-    ("argv", ["-c", "import sys; print(sys.argv, sys.orig_argv[1:], repr(sys.path[0]))", "a", "b c", "-m", "--x"],
-     0, None, False, None),
-    ("main-globals", ["-c", "print(sorted(globals()), __name__, __spec__, __loader__, __package__, __doc__)"],
-     0, None, False, None),
+    (
+        "excepthook",
+        ["-c", "import sys\nsys.excepthook = lambda t, v, tb: print('hook', t.__name__)\nraise OSError"],
+        1,
+        None,
+        False,
+        None,
+    ),
+    (
+        "argv",
+        ["-c", "import sys; print(sys.argv, sys.orig_argv[1:], repr(sys.path[0]))", "a", "b c", "-m", "--x"],
+        0,
+        None,
+        False,
+        None,
+    ),
+    (
+        "main-globals",
+        ["-c", "print(sorted(globals()), __name__, __spec__, __loader__, __package__, __doc__)"],
+        0,
+        None,
+        False,
+        None,
+    ),
     ("stdio", ["-c", STDIO_PROBE], 0, None, False, None),
     ("signals", ["-c", SIGNAL_PROBE], 0, None, False, None),
     ("process-group", ["-c", "import os; print(os.getpgrp(), os.getsid(0))"], 0, None, False, None),
-    ("unflushed", ["-c", "import sys; sys.stdout.write('no newline'); sys.stderr.write('err no newline')"],
-     0, None, False, None),
+    (
+        "unflushed",
+        ["-c", "import sys; sys.stdout.write('no newline'); sys.stderr.write('err no newline')"],
+        0,
+        None,
+        False,
+        None,
+    ),
     ("late-thread", ["-c", LATE_THREAD], 0, None, False, None),
     ("atexit", ["-c", "import atexit; atexit.register(print, 'bye'); print('hi')"], 0, None, False, None),
     ("warning", ["-c", "import warnings; warnings.warn('careful')"], 0, None, False, None),
@@ -179,20 +206,50 @@ CASES: list[tuple[str, list[str], int | None, Callable[[Path], None] | None, boo
     ("module", ["-m", "probe_mod", "x", "--y"], 1, _probe_module, True, None),
     ("package", ["-m", "probe_pkg", "arg"], 0, _probe_package, True, None),
     ("module-missing", ["-m", "no_such_module_xyz"], 1, None, False, None),
-    ("shadowed-preload", ["-c", "import e2e; print(e2e.__file__, getattr(e2e, 'SHADOW', False))"], 0, _shadow_e2e,
-     True, None),
-    ("project-elsewhere", ["-c", "import firmware_py.config as c, hil; print(c.__file__, hil.__file__)"], 0, None,
-     True, None),
+    (
+        "shadowed-preload",
+        ["-c", "import e2e; print(e2e.__file__, getattr(e2e, 'SHADOW', False))"],
+        0,
+        _shadow_e2e,
+        True,
+        None,
+    ),
+    (
+        "project-elsewhere",
+        ["-c", "import firmware_py.config as c, hil; print(c.__file__, hil.__file__)"],
+        0,
+        None,
+        True,
+        None,
+    ),
     ("cli-help", [*CLI, "controller", "--help"], 0, None, False, None),
-    ("numpy-blas", ["-c", "import numpy as np; a = np.random.default_rng(0).random((300, 300)); "
-                          "print(round(float(np.linalg.solve(a, a.sum(1)).sum()), 6))"], 0, None, False, None),
+    (
+        "numpy-blas",
+        [
+            "-c",
+            "import numpy as np; a = np.random.default_rng(0).random((300, 300)); "
+            "print(round(float(np.linalg.solve(a, a.sum(1)).sum()), 6))",
+        ],
+        0,
+        None,
+        False,
+        None,
+    ),
 ]
 
 
-@pytest.mark.parametrize(("tail", "expected", "setup", "in_tmp", "stdin"), [c[1:] for c in CASES],
-                         ids=[c[0] for c in CASES])
-def test_forked_equals_cold(server: ServerHandle, tmp_path: Path, tail: list[str], expected: int | None,
-                            setup: Callable[[Path], None] | None, in_tmp: bool, stdin: bytes | None) -> None:
+@pytest.mark.parametrize(
+    ("tail", "expected", "setup", "in_tmp", "stdin"), [c[1:] for c in CASES], ids=[c[0] for c in CASES]
+)
+def test_forked_equals_cold(
+    server: ServerHandle,
+    tmp_path: Path,
+    tail: list[str],
+    expected: int | None,
+    setup: Callable[[Path], None] | None,
+    in_tmp: bool,
+    stdin: bytes | None,
+) -> None:
     """Return code, stdout and stderr of a fork are byte-for-byte those of a cold interpreter."""
     cwd = tmp_path if in_tmp else ROOT
     if setup is not None:
@@ -200,7 +257,10 @@ def test_forked_equals_cold(server: ServerHandle, tmp_path: Path, tail: list[str
     want = cold(tail, input=stdin, cwd=cwd)
     got = forked(server, tail, input=stdin, cwd=cwd)
     assert (got.returncode, got.stdout.decode(), got.stderr.decode()) == (
-        want.returncode, want.stdout.decode(), want.stderr.decode())
+        want.returncode,
+        want.stdout.decode(),
+        want.stderr.decode(),
+    )
     if expected is not None:
         assert got.returncode == expected, got.stderr.decode()[-2000:]
 
@@ -214,7 +274,10 @@ def test_exit_codes_and_messages(server: ServerHandle) -> None:
     exc = forked(server, ["-c", "raise ValueError('boom')"])
     assert exc.returncode == 1
     assert exc.stderr.decode().splitlines() == [
-        "Traceback (most recent call last):", '  File "<string>", line 1, in <module>', "ValueError: boom"]
+        "Traceback (most recent call last):",
+        '  File "<string>", line 1, in <module>',
+        "ValueError: boom",
+    ]
 
 
 def test_unclosed_file_is_flushed_at_exit(server: ServerHandle, tmp_path: Path) -> None:
@@ -243,14 +306,17 @@ def test_env_and_umask_come_from_the_request(server: ServerHandle, tmp_path: Pat
 def test_stdio_on_a_tty_when_buffered(tmp_path: Path) -> None:
     """Without PYTHONUNBUFFERED, a tty stdout is line-buffered in the child, exactly as cold."""
     env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
-    code = ("import sys; print(sys.stdout.isatty(), sys.stdout.line_buffering, sys.stdout.write_through, "
-            "sys.stderr.line_buffering, type(sys.stdout.buffer).__name__, file=sys.stderr)")
+    code = (
+        "import sys; print(sys.stdout.isatty(), sys.stdout.line_buffering, sys.stdout.write_through, "
+        "sys.stderr.line_buffering, type(sys.stdout.buffer).__name__, file=sys.stderr)"
+    )
     master, slave = pty.openpty()
     try:
         with light_server(tmp_path, env=env) as handle:
             want = subprocess.run([PY, "-c", code], stdout=slave, stderr=PIPE, env=env, timeout=60)
-            with forkserver.spawn([PY, "-c", code], socket_path=handle.socket_path, stdout=slave, stderr=PIPE,
-                                  env=env) as proc:
+            with forkserver.spawn(
+                [PY, "-c", code], socket_path=handle.socket_path, stdout=slave, stderr=PIPE, env=env
+            ) as proc:
                 _, err = proc.communicate(timeout=60)
     finally:
         os.close(master)
@@ -265,8 +331,12 @@ def test_stdio_on_a_tty_when_buffered(tmp_path: Path) -> None:
 def test_stdout_to_a_file_and_stderr_to_stdout(server: ServerHandle, tmp_path: Path) -> None:
     out = tmp_path / "out.txt"
     with out.open("w") as fh:
-        proc = forkserver.spawn([PY, "-c", "import sys; print('to out'); print('to err', file=sys.stderr)"],
-                                socket_path=server.socket_path, stdout=fh, stderr=subprocess.STDOUT)
+        proc = forkserver.spawn(
+            [PY, "-c", "import sys; print('to out'); print('to err', file=sys.stderr)"],
+            socket_path=server.socket_path,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+        )
         assert proc.wait(timeout=30) == 0
     assert sorted(out.read_text().splitlines()) == ["to err", "to out"]
 
@@ -315,8 +385,13 @@ def test_communicate_timeout_keeps_partial_output(server: ServerHandle) -> None:
 
 
 def test_run_mirrors_subprocess_run(routed: ServerHandle) -> None:
-    res = forkserver.run([PY, "-c", "import sys; print(sys.stdin.read() * 2, end='')"], input="ab", text=True,
-                         capture_output=True, timeout=30)
+    res = forkserver.run(
+        [PY, "-c", "import sys; print(sys.stdin.read() * 2, end='')"],
+        input="ab",
+        text=True,
+        capture_output=True,
+        timeout=30,
+    )
     assert (res.returncode, res.stdout, res.stderr) == (0, "abab", "")
     with pytest.raises(subprocess.CalledProcessError) as failed:
         forkserver.run([PY, "-c", "raise SystemExit(4)"], check=True)
@@ -335,8 +410,9 @@ def test_signal_kills_with_default_disposition(server: ServerHandle, sig: signal
     The child has the requester's dispositions, as a cold start would: a shell running a job in the background
     leaves SIGINT ignored, and then neither a cold nor a forked child dies of it."""
     if signal.getsignal(sig) == signal.SIG_IGN:
-        cold = subprocess.Popen([PY, "-c", "print('ready', flush=True)\nimport time\ntime.sleep(60)"], stdout=PIPE,
-                                text=True)
+        cold = subprocess.Popen(
+            [PY, "-c", "print('ready', flush=True)\nimport time\ntime.sleep(60)"], stdout=PIPE, text=True
+        )
         assert cold.stdout is not None and cold.stdout.readline() == "ready\n"
         forked = ready_child(server, "pass")
         for proc in (cold, forked):
@@ -391,8 +467,13 @@ def test_child_is_a_separate_process_with_its_own_descriptors(server: ServerHand
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.bind(('127.0.0.1', 0))
         print(os.getpid(), os.getppid(), fds, os.readlink(f'/proc/self/fd/{s.fileno()}'), sep='|')""")
-    proc = forkserver.spawn([PY, "-c", body + "\nimport sys; sys.stdin.read()"], socket_path=server.socket_path,
-                            stdin=PIPE, stdout=PIPE, text=True)
+    proc = forkserver.spawn(
+        [PY, "-c", body + "\nimport sys; sys.stdin.read()"],
+        socket_path=server.socket_path,
+        stdin=PIPE,
+        stdout=PIPE,
+        text=True,
+    )
     assert proc.stdout is not None and proc.stdin is not None
     pid, ppid, fds, sock = proc.stdout.readline().strip().split("|")
     assert int(pid) == proc.pid and proc.pid not in (os.getpid(), server.pid)
@@ -423,12 +504,15 @@ def test_nesting_grandchild_goes_through_the_server(routed: ServerHandle) -> Non
     assert res.stdout.split() == ["ForkedProcess", str(routed.pid), "0"]
 
 
-def test_routing_rule(routed: ServerHandle, monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
-                      capsys: pytest.CaptureFixture[str]) -> None:
+def test_routing_rule(
+    routed: ServerHandle, monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """Only [sys.executable, -m|-c, ...] with $DUAV_FORKSERVER set goes to the server; the rest is plain Popen."""
+
     def kind(argv: list[str], **kwargs: Any) -> tuple[type, int]:
         with forkserver.popen(argv, stdout=subprocess.DEVNULL, **kwargs) as proc:
             return type(proc), proc.wait(timeout=30)
+
     assert kind([PY, "-c", "pass"]) == (ForkedProcess, 0)
     assert kind([PY, "-m", "json.tool", "--help"]) == (ForkedProcess, 0)
     assert kind(["/bin/sh", "-c", "exit 4"]) == (subprocess.Popen, 4)
@@ -438,8 +522,9 @@ def test_routing_rule(routed: ServerHandle, monkeypatch: pytest.MonkeyPatch, tmp
     other.symlink_to(PY)
     assert kind([str(other), "-c", "pass"]) == (subprocess.Popen, 0)
     # a start-up variable that differs: the server refuses, the client silently starts cold
-    assert kind([PY, "-c", "import sys; assert sys.flags.hash_randomization == 0"],
-                env={**os.environ, "PYTHONHASHSEED": "0"}) == (subprocess.Popen, 0)
+    assert kind(
+        [PY, "-c", "import sys; assert sys.flags.hash_randomization == 0"], env={**os.environ, "PYTHONHASHSEED": "0"}
+    ) == (subprocess.Popen, 0)
     monkeypatch.delenv(ENV_VAR)
     assert kind([PY, "-c", "pass"]) == (subprocess.Popen, 0)
     monkeypatch.setenv(ENV_VAR, str(tmp_path / "no-such.sock"))  # configured but gone: cold, with one warning
@@ -452,8 +537,10 @@ def test_routing_rule(routed: ServerHandle, monkeypatch: pytest.MonkeyPatch, tmp
 def test_route_table() -> None:
     """``PREFIX=PATH`` entries pick a server by the argv after the interpreter; the bare PATH is the default."""
     value = "-m firmware_py=/run/fw.sock; -m duav controller=/run/fw.sock;/run/all.sock"
-    assert forkserver.parse_routes(value) == ("/run/all.sock", [(["-m", "duav", "controller"], "/run/fw.sock"),
-                                                                (["-m", "firmware_py"], "/run/fw.sock")])
+    assert forkserver.parse_routes(value) == (
+        "/run/all.sock",
+        [(["-m", "duav", "controller"], "/run/fw.sock"), (["-m", "firmware_py"], "/run/fw.sock")],
+    )
     env = {ENV_VAR: value}
     with pytest.MonkeyPatch.context() as mp:
         for k, v in env.items():
@@ -478,9 +565,15 @@ def test_a_server_that_preloads_no_harness_shows_none(tmp_path: Path) -> None:
 
 def test_firmware_server_keeps_the_controller_alone(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Routed to a firmware-only server, the controller process has no harness and no scipy (the import contract)."""
-    with (forkserver.start_server(tmp_path / "fw.sock", preload=forkserver.FIRMWARE_PRELOAD,
-                                  project_packages=forkserver.FIRMWARE_PACKAGES, cwd=ROOT) as fw,
-          light_server(tmp_path) as default):
+    with (
+        forkserver.start_server(
+            tmp_path / "fw.sock",
+            preload=forkserver.FIRMWARE_PRELOAD,
+            project_packages=forkserver.FIRMWARE_PACKAGES,
+            cwd=ROOT,
+        ) as fw,
+        light_server(tmp_path) as default,
+    ):
         monkeypatch.setenv(ENV_VAR, forkserver.route_value(default, {"-c": fw}))
         code = f"import firmware_py.node; {HARNESS_PROBE}; print(len(sys.modules))"
         res = forkserver.run([PY, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
@@ -552,12 +645,17 @@ def _median_start(start: Callable[[], object], n: int) -> float:
 def test_startup_through_the_server_is_faster(server: ServerHandle, capsys: pytest.CaptureFixture[str]) -> None:
     """Print cold vs forked start-up; a fork should win by a wide margin, but timings are not asserted."""
     lines = []
-    for tail, n in ((["-c", "pass"], 5), (["-c", "import numpy, scipy.linalg, cantools, can"], 2),
-                    ([*CLI, "controller", "--help"], 2)):
+    for tail, n in (
+        (["-c", "pass"], 5),
+        (["-c", "import numpy, scipy.linalg, cantools, can"], 2),
+        ([*CLI, "controller", "--help"], 2),
+    ):
         t_cold = _median_start(lambda tail=tail: cold(tail, cwd=ROOT), n)
         t_fork = _median_start(lambda tail=tail: forked(server, tail, cwd=ROOT), n)
-        lines.append(f"{' '.join(tail)[:48]:48s} cold {1000 * t_cold:7.1f} ms   fork {1000 * t_fork:6.1f} ms   "
-                     f"x{t_cold / t_fork:.0f}")
+        lines.append(
+            f"{' '.join(tail)[:48]:48s} cold {1000 * t_cold:7.1f} ms   fork {1000 * t_fork:6.1f} ms   "
+            f"x{t_cold / t_fork:.0f}"
+        )
     with capsys.disabled():
         print("\nstart-up (median): preload took", server.info and server.info.get("preload_s"), "s")
         print("\n".join(lines))

@@ -42,8 +42,13 @@ def test_the_test_config_is_the_shipped_one_with_two_keys_uncommented(tmp_path: 
 def test_the_broken_config_fails_with_the_line_the_journal_must_show(tmp_path: Path) -> None:
     path = tmp_path / "controller.toml"
     path.write_text(sr.BROKEN_CONFIG)
-    out = subprocess.run([sys.executable, "-m", "duav", "controller", "--check-config", str(path)], cwd=ROOT,
-                         capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "duav", "controller", "--check-config", str(path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 2 and out.stderr.strip() == sr.BROKEN_CONFIG_ERROR
 
 
@@ -80,16 +85,25 @@ def test_the_generator_writes_units_systemd_accepts(tmp_path: Path) -> None:
     early = dirs[1]
     assert (early / "default.target").readlink() == Path(sr.TEST_TARGET)
     mounts = {p.name for p in early.glob("*.mount")}
-    names = subprocess.run(["systemd-escape", "--path", "--suffix=mount", "/tmp", "/var/tmp", sr.GUEST_SHARE],
-                           capture_output=True, text=True, check=True).stdout.split()
+    names = subprocess.run(
+        ["systemd-escape", "--path", "--suffix=mount", "/tmp", "/var/tmp", sr.GUEST_SHARE],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
     assert mounts == set(names) == {p.name for p in (early / "local-fs.target.requires").iterdir()}
     service = (early / sr.TEST_UNIT).read_text()
     assert f"ExecStart={sr.SYSTEM_PYTHON} -u {sr.GUEST_SHARE}/guest.py {sr.GUEST_SHARE}" in service
     assert "SuccessAction=poweroff-force" in service and "FailureAction=poweroff-force" in service
     assert f"What={sr.SHARE_TAG}" in (early / names[2]).read_text()
     units = [str(early / n) for n in (*names, sr.TEST_UNIT, sr.TEST_TARGET)]
-    verify = subprocess.run(["systemd-analyze", "verify", "--man=no", "--recursive-errors=no", *units],
-                            capture_output=True, text=True, timeout=120, cwd=early)
+    verify = subprocess.run(
+        ["systemd-analyze", "verify", "--man=no", "--recursive-errors=no", *units],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=early,
+    )
     assert (verify.returncode, (verify.stdout + verify.stderr).strip()) == (0, "")
     assert not [p for d in (dirs[0], dirs[2]) for p in d.iterdir()]
 
@@ -101,9 +115,12 @@ def test_the_vm_shares_the_phase_directory_and_passes_the_generator_path(tmp_pat
     assert argv[argv.index("--append") + 1] == f"SYSTEMD_GENERATOR_PATH={tmp_path}/generator"
     (qemu,) = [a for a in argv if a.startswith("--qemu-opts=")]
     shares = qemu.removeprefix("--qemu-opts=").split(" ")
-    assert shares == ["-virtfs", f"local,path={tmp_path},mount_tag={sr.SHARE_TAG},security_model=none,multidevs=remap",
-                      "-virtfs", f"local,path={tmp_path}/opt-duav,mount_tag={sr.VENV_TAG},security_model=none,"
-                      "readonly=on,multidevs=remap"]
+    assert shares == [
+        "-virtfs",
+        f"local,path={tmp_path},mount_tag={sr.SHARE_TAG},security_model=none,multidevs=remap",
+        "-virtfs",
+        f"local,path={tmp_path}/opt-duav,mount_tag={sr.VENV_TAG},security_model=none,readonly=on,multidevs=remap",
+    ]
     for bad in ("a b", "a,b", "a:b"):
         with pytest.raises(sr.RunnerError, match="blanks, commas or colons"):
             sr.vng_argv(Path("/x/vng"), Path("/k"), tmp_path / bad)
@@ -116,9 +133,13 @@ def test_the_scratch_directory_is_not_under_tmp() -> None:
 
 def test_read_journal_takes_byte_array_messages(tmp_path: Path) -> None:
     path = tmp_path / "j.json"
-    path.write_text(json.dumps({"__REALTIME_TIMESTAMP": "1500000", "MESSAGE": list(b"caf\xc3\xa9 \xff")}) + "\n"
-                    + "not json\n" + json.dumps({"__REALTIME_TIMESTAMP": "2500000", "SYSLOG_IDENTIFIER": "duav",
-                                                  "MESSAGE": "plain"}) + "\n")
+    path.write_text(
+        json.dumps({"__REALTIME_TIMESTAMP": "1500000", "MESSAGE": list(b"caf\xc3\xa9 \xff")})
+        + "\n"
+        + "not json\n"
+        + json.dumps({"__REALTIME_TIMESTAMP": "2500000", "SYSLOG_IDENTIFIER": "duav", "MESSAGE": "plain"})
+        + "\n"
+    )
     assert sr.read_journal(path) == [(1.5, "", "café \ufffd"), (2.5, "duav", "plain")]
 
 
@@ -132,9 +153,12 @@ def trim_evidence(results: Path, dest: Path) -> None:
     dest.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(results / "steps.json", dest / "steps.json")
     entries = [json.loads(line) for line in (results / "journal-unit.json").read_text().splitlines()]
-    (dest / "journal-unit.json").write_text("".join(
-        json.dumps({k: e[k] for k in ("__REALTIME_TIMESTAMP", "SYSLOG_IDENTIFIER", "MESSAGE") if k in e}) + "\n"
-        for e in entries))
+    (dest / "journal-unit.json").write_text(
+        "".join(
+            json.dumps({k: e[k] for k in ("__REALTIME_TIMESTAMP", "SYSLOG_IDENTIFIER", "MESSAGE") if k in e}) + "\n"
+            for e in entries
+        )
+    )
     stop = next(s for s in json.loads((results / "steps.json").read_text()) if s["name"] == "stop")
     keep = []
     for line in (results / "candump.log").read_text().splitlines():
@@ -191,6 +215,7 @@ def test_the_capture_decodes_to_tracking_then_one_neutral_frame_and_a_status(fra
 
 def test_a_watchdog_that_never_fires_fails_the_watchdog_step(tmp_path: Path, frames: list[sr.Frame]) -> None:
     """What WatchdogSec= removed does: the stopped process keeps its MainPID, nothing in the journal."""
+
     def change(steps: list[dict], journal: list[dict]) -> None:
         wd = step(steps, "watchdog")
         wd["snapshots"]["gone"] = {**wd["snapshots"]["before"], "outcome": "timeout", "waited_s": "60.0"}
@@ -203,60 +228,83 @@ def test_a_watchdog_that_never_fires_fails_the_watchdog_step(tmp_path: Path, fra
     assert failure.line().startswith("FAILED watchdog: MainPID ")
 
 
-@pytest.mark.parametrize(("pattern", "missing"), [
-    (r"Fatal Python error", "Python's 'Fatal Python error: Aborted'"),
-    (r'File "/opt/duav', "traceback of the controller's loop"),
-    (r"SIGABRT", "SIGABRT to the hung process"),
-])
-def test_the_watchdog_step_needs_the_abort_and_its_traceback(tmp_path: Path, frames: list[sr.Frame], pattern: str,
-                                                             missing: str) -> None:
+@pytest.mark.parametrize(
+    ("pattern", "missing"),
+    [
+        (r"Fatal Python error", "Python's 'Fatal Python error: Aborted'"),
+        (r'File "/opt/duav', "traceback of the controller's loop"),
+        (r"SIGABRT", "SIGABRT to the hung process"),
+    ],
+)
+def test_the_watchdog_step_needs_the_abort_and_its_traceback(
+    tmp_path: Path, frames: list[sr.Frame], pattern: str, missing: str
+) -> None:
     failure = only_failure(sr.judge(evidence(tmp_path, frames, lambda s, j: drop_messages(j, pattern))))
     assert failure.step == "watchdog" and f"no {missing}" in failure.detail
 
 
 def test_a_unit_that_cannot_open_the_bus_fails_ready(tmp_path: Path, frames: list[sr.Frame]) -> None:
     def change(steps: list[dict], journal: list[dict]) -> None:
-        step(steps, "ready")["snapshots"]["after"].update(ActiveState="failed", SubState="failed", MainPID="0",
-                                                          Result="exit-code", outcome="hopeless")
+        step(steps, "ready")["snapshots"]["after"].update(
+            ActiveState="failed", SubState="failed", MainPID="0", Result="exit-code", outcome="hopeless"
+        )
 
     failure = only_failure(sr.judge(evidence(tmp_path, frames, change)))
     assert failure.step == "ready" and "ActiveState=failed" in failure.detail
 
 
 def test_a_restart_before_ready_fails_ready(tmp_path: Path, frames: list[sr.Frame]) -> None:
-    failure = only_failure(sr.judge(evidence(
-        tmp_path, frames, lambda s, j: step(s, "ready")["snapshots"]["after"].update(NRestarts="1"))))
+    failure = only_failure(
+        sr.judge(evidence(tmp_path, frames, lambda s, j: step(s, "ready")["snapshots"]["after"].update(NRestarts="1")))
+    )
     assert failure.step == "ready" and "restarted on its way to READY" in failure.detail
 
 
 def test_failsafe_is_not_tracking(tmp_path: Path, frames: list[sr.Frame]) -> None:
-    failure = only_failure(sr.judge(evidence(tmp_path, frames, lambda s, j: step(s, "kill")["snapshots"]["after"]
-                                             .update(StatusText="FAILSAFE (FEEDBACK_TIMEOUT), law tde-ismc-smooth, "
-                                                     "50 Hz", outcome="timeout"))))
+    failure = only_failure(
+        sr.judge(
+            evidence(
+                tmp_path,
+                frames,
+                lambda s, j: step(s, "kill")["snapshots"]["after"].update(
+                    StatusText="FAILSAFE (FEEDBACK_TIMEOUT), law tde-ismc-smooth, 50 Hz", outcome="timeout"
+                ),
+            )
+        )
+    )
     assert failure.step == "kill" and "not tracking again" in failure.detail
 
 
 def test_a_unit_started_by_hand_or_before_can0_fails(tmp_path: Path, frames: list[sr.Frame]) -> None:
     def by_hand(steps: list[dict], journal: list[dict]) -> None:
-        step(steps, "starts-on-can0")["commands"].append({"argv": ["systemctl", "start", guest.UNIT], "rc": 0,
-                                                           "out": ""})
+        step(steps, "starts-on-can0")["commands"].append(
+            {"argv": ["systemctl", "start", guest.UNIT], "rc": 0, "out": ""}
+        )
 
     assert only_failure(sr.judge(evidence(tmp_path, frames, by_hand))).step == "starts-on-can0"
-    early = only_failure(sr.judge(evidence(tmp_path, frames, lambda s, j: step(s, "enable")["snapshots"]["after"]
-                                           .update(ActiveState="activating"))))
+    early = only_failure(
+        sr.judge(
+            evidence(
+                tmp_path, frames, lambda s, j: step(s, "enable")["snapshots"]["after"].update(ActiveState="activating")
+            )
+        )
+    )
     assert early.step == "enable" and "must be inactive" in early.detail
 
 
 def test_stop_needs_the_neutral_frame_last_and_a_status_after_it(tmp_path: Path, frames: list[sr.Frame]) -> None:
     last = max(i for i, f in enumerate(frames) if f.frame_id == 0x101)
-    moved = [*frames[:last], sr.Frame(frames[last].t, 0x101, False), *frames[last + 1:]]
+    moved = [*frames[:last], sr.Frame(frames[last].t, 0x101, False), *frames[last + 1 :]]
     failure = only_failure(sr.judge(evidence(tmp_path, moved)))
     assert failure.step == "stop" and "is not neutral" in failure.detail
     no_status = [f for f in frames if not (f.frame_id == 0x300 and f.t >= frames[last].t)]
     failure = only_failure(sr.judge(evidence(tmp_path, no_status)))
     assert failure.step == "stop" and "no CTRL_STATUS on can0 after the neutral RUDDER_CMD" in failure.detail
-    timeout = only_failure(sr.judge(evidence(tmp_path, frames, lambda s, j: step(s, "stop")["snapshots"]["after"]
-                                             .update(Result="timeout"))))
+    timeout = only_failure(
+        sr.judge(
+            evidence(tmp_path, frames, lambda s, j: step(s, "stop")["snapshots"]["after"].update(Result="timeout"))
+        )
+    )
     assert timeout.step == "stop" and "Result=timeout" in timeout.detail
 
 
@@ -267,14 +315,20 @@ def test_broken_config_needs_five_starts_the_error_line_and_failed(tmp_path: Pat
 
     failure = only_failure(sr.judge(evidence(tmp_path, frames, four_starts)))
     assert failure.step == "broken-config" and "4 starts ended with exit status 2, not 5" in failure.detail
-    failure = only_failure(sr.judge(evidence(tmp_path, frames,
-                                             lambda s, j: drop_messages(j, "allowed range is"))))
+    failure = only_failure(sr.judge(evidence(tmp_path, frames, lambda s, j: drop_messages(j, "allowed range is"))))
     assert failure.step == "broken-config" and "error line" in failure.detail
 
 
 def test_an_interpreter_under_a_home_directory_fails_install(tmp_path: Path, frames: list[sr.Frame]) -> None:
-    failure = only_failure(sr.judge(evidence(tmp_path, frames, lambda s, j: step(s, "install")
-                                             .update(python="/root/.pyenv/versions/3.11.7/bin/python3.11"))))
+    failure = only_failure(
+        sr.judge(
+            evidence(
+                tmp_path,
+                frames,
+                lambda s, j: step(s, "install").update(python="/root/.pyenv/versions/3.11.7/bin/python3.11"),
+            )
+        )
+    )
     assert failure.step == "install" and "not the system Python" in failure.detail
 
 

@@ -42,8 +42,9 @@ def _run_script(tmp_path: Path, cmd: list[str] | str, env: dict[str, str], stub_
     script = tmp_path / "guest.sh"
     script.write_text(vr.build_guest_script(cmd, cwd=workdir, env=env, rc_file=rc_file))
     path = f"{_stub_bin(tmp_path, stub_rc)}{os.pathsep}{os.environ['PATH']}"
-    proc = subprocess.run(["/bin/sh", str(script)], env={"PATH": path}, capture_output=True,
-                          text=True, timeout=30, check=False)
+    proc = subprocess.run(
+        ["/bin/sh", str(script)], env={"PATH": path}, capture_output=True, text=True, timeout=30, check=False
+    )
     return proc, rc_file
 
 
@@ -61,25 +62,32 @@ def test_guest_script_quotes_argv(tmp_path: Path) -> None:
 def test_guest_script_exports_env(tmp_path: Path) -> None:
     """Given env vars (with shell metacharacters) and the DUAV_* markers are exported."""
     tmpdir = tmp_path / "guest tmp"
-    env = vr.guest_env({"WEIRD": "it's $x \"q\" `id`", "TMPDIR": str(tmpdir)},
-                       host={"PATH": "/usr/bin:/bin", "HOME": "/h o"})
+    env = vr.guest_env(
+        {"WEIRD": 'it\'s $x "q" `id`', "TMPDIR": str(tmpdir)}, host={"PATH": "/usr/bin:/bin", "HOME": "/h o"}
+    )
     keys = ["WEIRD", "HOME", "DUAV_VCAN_WHERE", "DUAV_IN_VM", "PYTHONUNBUFFERED"]
     code = f"import json, os; print(json.dumps({{k: os.environ.get(k) for k in {keys!r}}}))"
     proc, _ = _run_script(tmp_path, [sys.executable, "-c", code], env)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout) == {
-        "WEIRD": "it's $x \"q\" `id`", "HOME": "/h o", "DUAV_VCAN_WHERE": "qemu",
-        "DUAV_IN_VM": "1", "PYTHONUNBUFFERED": "1",
+        "WEIRD": 'it\'s $x "q" `id`',
+        "HOME": "/h o",
+        "DUAV_VCAN_WHERE": "qemu",
+        "DUAV_IN_VM": "1",
+        "PYTHONUNBUFFERED": "1",
     }
     assert tmpdir.is_dir()
 
 
-@pytest.mark.parametrize(("cmd", "expected"), [
-    ([sys.executable, "-c", "raise SystemExit(3)"], 3),
-    ("exit 7", 7),
-    ("false || exit 42", 42),
-    (["sh", "-c", "kill -9 $$"], 137),
-])
+@pytest.mark.parametrize(
+    ("cmd", "expected"),
+    [
+        ([sys.executable, "-c", "raise SystemExit(3)"], 3),
+        ("exit 7", 7),
+        ("false || exit 42", 42),
+        (["sh", "-c", "kill -9 $$"], 137),
+    ],
+)
 def test_guest_script_propagates_exit_code(tmp_path: Path, cmd: list[str] | str, expected: int) -> None:
     """The command's exit code is the script's exit code and is written to the rc file."""
     proc, rc_file = _run_script(tmp_path, cmd, {})
@@ -100,8 +108,12 @@ def test_guest_script_sets_up_vcan0_first() -> None:
     """The script loads vcan, creates and raises vcan0 and vcan1 with txqueuelen 1000 before the command."""
     text = vr.build_guest_script(["true"], cwd=Path("/w"), env={}, rc_file=Path("/tmp/r"))
     for ch in ("vcan0", "vcan1"):
-        for part in ("modprobe vcan", f"ip link add dev {ch} type vcan", f"ip link set up {ch}",
-                     f"ip link set {ch} txqueuelen 1000"):
+        for part in (
+            "modprobe vcan",
+            f"ip link add dev {ch} type vcan",
+            f"ip link set up {ch}",
+            f"ip link set {ch} txqueuelen 1000",
+        ):
             assert part in text
     assert text.index("txqueuelen") < text.index("cd /w")
 
@@ -221,6 +233,7 @@ def test_ensure_vm_tooling_quick_when_present(monkeypatch: pytest.MonkeyPatch) -
 
 def test_runner_failure_is_125(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     """A tooling failure gives RUNNER_FAILURE, distinct from the command's own code."""
+
     def fail() -> vr.VmTooling:
         raise vr.RunnerError("no /boot/vmlinuz-* kernel found")
 
@@ -271,8 +284,16 @@ def test_uml_argv_boots_the_host_root_through_hostfs(tmp_path: Path) -> None:
     tools = vr.UmlTooling(Path("/usr/bin/linux.uml"), ())
     argv = vr.build_uml_argv(tools, tmp_path / "init.sh", tmp_path)
     assert argv[0] == "/usr/bin/linux.uml"
-    for arg in ("mem=3G", "rootfstype=hostfs", "rootflags=/", "rw", f"init={tmp_path / 'init.sh'}",
-                f"uml_dir={tmp_path}", "con0=null,fd:1", "con1=null,fd:2"):
+    for arg in (
+        "mem=3G",
+        "rootfstype=hostfs",
+        "rootflags=/",
+        "rw",
+        f"init={tmp_path / 'init.sh'}",
+        f"uml_dir={tmp_path}",
+        "con0=null,fd:1",
+        "con1=null,fd:2",
+    ):
         assert arg in argv
 
 
@@ -298,8 +319,9 @@ def test_a_uml_guest_that_does_not_boot_falls_back_to_qemu(monkeypatch: pytest.M
     assert ran == ["uml"], "a named guest has no fallback"
 
 
-def test_a_uml_guest_that_dies_under_the_command_is_not_run_again(monkeypatch: pytest.MonkeyPatch,
-                                                                   tmp_path: Path) -> None:
+def test_a_uml_guest_that_dies_under_the_command_is_not_run_again(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
     """Once the command started, its failure is the answer: running it a second time in qemu would hide it."""
     ran = _no_native(monkeypatch)
 
@@ -317,8 +339,9 @@ def test_native_path_exit_code_and_env(monkeypatch: pytest.MonkeyPatch, tmp_path
     """Natively the command's code is returned and DUAV_VCAN_WHERE=native is exported."""
     monkeypatch.setattr(vr, "ensure_vcan_native", lambda channel=vr.CHANNEL: True)
     out = tmp_path / "where"
-    rc = vr.run_with_vcan(f'printf %s "$DUAV_VCAN_WHERE $X" > {shlex.quote(str(out))}; exit 4',
-                          cwd=tmp_path, timeout_s=10, env={"X": "y"})
+    rc = vr.run_with_vcan(
+        f'printf %s "$DUAV_VCAN_WHERE $X" > {shlex.quote(str(out))}; exit 4', cwd=tmp_path, timeout_s=10, env={"X": "y"}
+    )
     assert rc == 4
     assert out.read_text() == "native y"
 

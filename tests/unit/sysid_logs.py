@@ -31,24 +31,52 @@ VALID = FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID
 CHIRP = Excitation("chirp", 5.0, 0.05, 5.0, 20.0)
 
 
-def excitation_run(rate_hz: float = 200.0, *, k_scale: float = 1.0, q_scale: float = 1.0, p_scale: float = 1.0,
-                   lag_s: float = 1.0, delay: int = 1, seed: int = 3, excitation: Excitation | None = CHIRP,
-                   start_s: float = 1.0, duration_s: float = 22.0) -> tuple[Trajectories, float]:
+def excitation_run(
+    rate_hz: float = 200.0,
+    *,
+    k_scale: float = 1.0,
+    q_scale: float = 1.0,
+    p_scale: float = 1.0,
+    lag_s: float = 1.0,
+    delay: int = 1,
+    seed: int = 3,
+    excitation: Excitation | None = CHIRP,
+    start_s: float = 1.0,
+    duration_s: float = 22.0,
+) -> tuple[Trajectories, float]:
     """tde-ismc-smooth (configured for the nominal plant) tracking (c) on a true plant, the excitation added from
     ``start_s``, with the wire's quantisation (a lockstep run's bus); returns the trajectories and dt."""
     dt = 1.0 / rate_hz
     params = plant_params("realistic", lag_time_constant_s=lag_s, transport_delay_samples=delay, seed=seed)
     n = round(duration_s / dt)
     exc = None if excitation is None else excitation.value(np.arange(n) * dt - start_s)
-    traj = closed_loop("tde-ismc-smooth", [get_reference("c")], params, replace(sim_settings(params), rate_hz=rate_hz),
-                       n_steps=n, dt_s=dt, wire=True, excitation_deg=exc,
-                       faults=Faults(k_scale=k_scale, q_scale=q_scale, p_scale=p_scale))
+    traj = closed_loop(
+        "tde-ismc-smooth",
+        [get_reference("c")],
+        params,
+        replace(sim_settings(params), rate_hz=rate_hz),
+        n_steps=n,
+        dt_s=dt,
+        wire=True,
+        excitation_deg=exc,
+        faults=Faults(k_scale=k_scale, q_scale=q_scale, p_scale=p_scale),
+    )
     return traj, dt
 
 
-def frames_of(traj: Trajectories, dt: float, *, sysid_from_s: float | None = 1.0, sysid_until_s: float = 21.0,
-              statuses: bool = True, commands: bool = True, lockstep: bool = True, preroll: int = 0,
-              t0: float = 1000.0, wall_dt: float = 0.00013) -> list[can.Message]:
+def frames_of(
+    traj: Trajectories,
+    dt: float,
+    *,
+    sysid_from_s: float | None = 1.0,
+    sysid_until_s: float = 21.0,
+    statuses: bool = True,
+    commands: bool = True,
+    lockstep: bool = True,
+    preroll: int = 0,
+    t0: float = 1000.0,
+    wall_dt: float = 0.00013,
+) -> list[can.Message]:
     """The frames a lockstep run of ``traj`` puts on the bus, in order, with wall-clock timestamps ``wall_dt`` apart
     (lockstep: not the simulated time): per sample k, PLANT_STATUS every 20 ms (lockstep), YAW_FEEDBACK k, then the
     RUDDER_CMD answering it and CTRL_STATUS every 20 ms (SYSID_ACTIVE from ``sysid_from_s`` to ``sysid_until_s``).
@@ -62,6 +90,7 @@ def frames_of(traj: Trajectories, dt: float, *, sysid_from_s: float | None = 1.0
         frame.timestamp = clock[0]
         clock[0] += wall_dt
         out.append(frame)
+
     for _ in range(preroll):
         put(YawFeedback(0.0, 0.0, VALID))
         if commands:

@@ -17,8 +17,9 @@ HEAVY = ("scipy", "matplotlib")
 
 def imported_modules(argv: list[str]) -> set[str]:
     """Every module a real process of ``argv`` imports (``python -X importtime``), the process run for real."""
-    proc = subprocess.run([sys.executable, "-X", "importtime", *argv], capture_output=True, text=True, cwd=ROOT,
-                          timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-X", "importtime", *argv], capture_output=True, text=True, cwd=ROOT, timeout=120
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     return {m.group(1).strip() for m in re.finditer(r"^import time:\s+\d+ \|\s+\d+ \|\s+(.+)$", proc.stderr, re.M)}
 
@@ -26,8 +27,7 @@ def imported_modules(argv: list[str]) -> set[str]:
 def test_the_import_contracts_hold() -> None:
     lint = shutil.which("lint-imports")
     assert lint, "import-linter is a test dependency (pip install -e .[test])"
-    proc = subprocess.run([lint, str(ROOT / "pyproject.toml")], capture_output=True, text=True, cwd=ROOT,
-                          timeout=300)
+    proc = subprocess.run([lint, str(ROOT / "pyproject.toml")], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:]
     contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
     assert len(contracts) >= 6  # the firmware, the harness against the test bed, the layers, laws, models, cycles
@@ -36,8 +36,9 @@ def test_the_import_contracts_hold() -> None:
 
 @pytest.mark.parametrize("entry", [["-m", "firmware_py"], ["-m", "duav", "controller"]])
 def test_the_controller_process_imports_no_harness_and_no_heavy_library(entry: list[str]) -> None:
-    modules = imported_modules([*entry, "--interface", "virtual", "--channel", "arch", "--duration", "0.05",
-                                "--autostart"])
+    modules = imported_modules(
+        [*entry, "--interface", "virtual", "--channel", "arch", "--duration", "0.05", "--autostart"]
+    )
     assert "firmware_py.node" in modules  # it did run the controller
     hil = sorted(m for m in modules if m == "hil" or m.startswith("hil."))
     assert hil == [], hil
@@ -83,6 +84,10 @@ def test_every_import_of_the_wheel_names_a_module_or_name_that_exists() -> None:
         return bool(parent) and exists(parent) and hasattr(importlib.import_module(parent), attr)
 
     paths = [ROOT / "duav.py", *sorted((ROOT / "firmware_py").rglob("*.py")), *sorted((ROOT / "hil").rglob("*.py"))]
-    missing = [f"{path.relative_to(ROOT)}:{line}: {name}" for path in paths
-               for line, name in _first_party_imports(path) if not exists(name)]
+    missing = [
+        f"{path.relative_to(ROOT)}:{line}: {name}"
+        for path in paths
+        for line, name in _first_party_imports(path)
+        if not exists(name)
+    ]
     assert missing == [], missing

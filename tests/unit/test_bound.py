@@ -20,8 +20,9 @@ ROOT = Path(__file__).resolve().parents[2]
 REALISTIC = plant_params("realistic")
 
 
-@pytest.mark.parametrize(("ref", "tv", "want"), [("a", 1544.1, 0.79), ("b", 898.2, 8.61), ("c", 584.4, 0.34),
-                                                 ("d", 2939.3, 8.71)])
+@pytest.mark.parametrize(
+    ("ref", "tv", "want"), [("a", 1544.1, 0.79), ("b", 898.2, 8.61), ("c", 584.4, 0.34), ("d", 2939.3, 8.71)]
+)
 def test_the_bound_of_the_issue(ref: str, tv: float, want: float) -> None:
     """Issue 21's table: the bound at tde-ismc-smooth's TV (as measured when the issue was written, 2 decimals)."""
     b = bound.solve(get_reference(ref), REALISTIC, tv_budget_deg=tv)
@@ -57,19 +58,43 @@ def test_bad_input_is_refused() -> None:
 
 
 def test_duav_bound_json_and_errors(tmp_path: Path) -> None:
-    out = subprocess.run([sys.executable, "-m", "duav", "bound", "--reference", "d", "--tv-budget", "1000", "--law",
-                          "tde-ismc-smooth", "--json", "--plot", str(tmp_path)], capture_output=True, text=True,
-                         cwd=ROOT, timeout=600)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "duav",
+            "bound",
+            "--reference",
+            "d",
+            "--tv-budget",
+            "1000",
+            "--law",
+            "tde-ismc-smooth",
+            "--json",
+            "--plot",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=600,
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     doc = json.loads(out.stdout)
     (row,) = doc["bounds"]
     assert row["reference"] == "d" and row["tv_budget_deg"] == 1000.0 and row["control_tv_deg"] <= 1000.0 + 1e-3
     assert row["not_moving_rmse_deg"] == pytest.approx(30 / np.sqrt(2), rel=1e-3)
     (law,) = row["laws"]
-    assert law["law"] == "tde-ismc-smooth" and law["ratio"] == pytest.approx(law["rmse_deg"]
-                                                                           / law["bound_at_tv_rmse_deg"])
+    assert law["law"] == "tde-ismc-smooth" and law["ratio"] == pytest.approx(
+        law["rmse_deg"] / law["bound_at_tv_rmse_deg"]
+    )
     assert law["worse_than_not_moving"] is True  # the smooth law on (d): saturated and half a period behind
     assert (tmp_path / "bound_d.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    bad = subprocess.run([sys.executable, "-m", "duav", "bound", "--tv-budget", "-3"], capture_output=True, text=True,
-                         cwd=ROOT, timeout=60)
+    bad = subprocess.run(
+        [sys.executable, "-m", "duav", "bound", "--tv-budget", "-3"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "--tv-budget" in bad.stderr

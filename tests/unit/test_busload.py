@@ -63,8 +63,9 @@ def test_cli_prints_table(capsys: pytest.CaptureFixture[str]) -> None:
     assert "41.98" in text and "ABOVE the 40% goal" in text and "bit rate 1000000" in text
     assert main(["busload", "--setpoint-rate-hz", "500", "--plant-status-hz", "10"]) == 0
     assert "34.70" in capsys.readouterr().out
-    proc = subprocess.run([sys.executable, "-m", "duav", "busload", "--bitrate", "500000"],
-                          capture_output=True, text=True, check=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "duav", "busload", "--bitrate", "500000"], capture_output=True, text=True, check=True
+    )
     assert "83.97" in proc.stdout
     bad = subprocess.run([sys.executable, "-m", "duav", "busload", "--rate-hz", "nan"], capture_output=True, text=True)
     assert bad.returncode == 2 and "--rate-hz" in bad.stderr and "Traceback" not in bad.stderr

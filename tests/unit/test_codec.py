@@ -168,9 +168,7 @@ def test_quantise_vectorised_bit_for_bit(message: str, signal: str) -> None:
     sig = dbc.signal(message, signal)
     lo, hi = dbc.signal_range(message, signal)
     scale = dbc.scale(message, signal)
-    halves = (
-        rng.integers(round(lo / scale), round(hi / scale), 1000) + 0.5
-    ) * scale  # ties: half-even matters
+    halves = (rng.integers(round(lo / scale), round(hi / scale), 1000) + 0.5) * scale  # ties: half-even matters
     values = np.concatenate([rng.uniform(lo, hi, 3000), halves, [lo, hi, 0.0, -0.0]])
     values = values[(values >= lo) & (values <= hi)]
     vectorised = quantise(values, scale)
@@ -436,9 +434,7 @@ def _protected_raw(name: str, raw: dict[str, int], counter: int = 0) -> tuple[in
     """A frame with arbitrary raw values and a valid E2E CRC (bypasses the encoder's checks)."""
     db = dbc.database()
     data = bytearray(
-        db.encode_message(
-            name, {**raw, f"{name}_CRC": 0, f"{name}_COUNTER": counter}, scaling=False, strict=False
-        )
+        db.encode_message(name, {**raw, f"{name}_CRC": 0, f"{name}_COUNTER": counter}, scaling=False, strict=False)
     )
     e2e_p02_protect(data, dbc.e2e_data_ids(name), length=8, increment_counter=False)
     return db.get_message_by_name(name).frame_id, bytes(data)
@@ -468,15 +464,9 @@ def test_out_of_range_rejected(frame: tuple[int, bytes], detail: str) -> None:
 
 
 def test_out_of_range_frame_does_not_move_the_reference() -> None:
-    bad = _protected_raw(
-        "RUDDER_CMD", {"RUDDER_1": -4096, "RUDDER_2": 0, "RUDDER_3": 0, "RUDDER_4": 0}, counter=1
-    )
-    good0 = _protected_raw(
-        "RUDDER_CMD", {"RUDDER_1": 1, "RUDDER_2": 0, "RUDDER_3": 0, "RUDDER_4": 0}, counter=0
-    )
-    good2 = _protected_raw(
-        "RUDDER_CMD", {"RUDDER_1": 2, "RUDDER_2": 0, "RUDDER_3": 0, "RUDDER_4": 0}, counter=2
-    )
+    bad = _protected_raw("RUDDER_CMD", {"RUDDER_1": -4096, "RUDDER_2": 0, "RUDDER_3": 0, "RUDDER_4": 0}, counter=1)
+    good0 = _protected_raw("RUDDER_CMD", {"RUDDER_1": 1, "RUDDER_2": 0, "RUDDER_3": 0, "RUDDER_4": 0}, counter=0)
+    good2 = _protected_raw("RUDDER_CMD", {"RUDDER_1": 2, "RUDDER_2": 0, "RUDDER_3": 0, "RUDDER_4": 0}, counter=2)
     decoder = Decoder()
     assert isinstance(decoder.decode(*good0), Accepted)
     assert decoder.decode(*bad).reason is RejectReason.OUT_OF_RANGE  # type: ignore[union-attr]
@@ -526,14 +516,10 @@ def test_unexpected_exception_becomes_malformed(monkeypatch: pytest.MonkeyPatch)
     frame = Encoder().encode(PlantStatus(1.0, PlantFault(0), True, 1))
     monkeypatch.setattr(dbc.message("PLANT_STATUS"), "decode", boom)  # cantools' unpacking raises
     result = Decoder(generated=False).decode(*frame)
-    assert (
-        isinstance(result, Rejected) and result.reason is RejectReason.MALFORMED and "boom" in result.detail
-    )
+    assert isinstance(result, Rejected) and result.reason is RejectReason.MALFORMED and "boom" in result.detail
     monkeypatch.setattr(MessageSpec, "unpacked", boom)  # and so does the generated codec's
     result = Decoder().decode(*frame)
-    assert (
-        isinstance(result, Rejected) and result.reason is RejectReason.MALFORMED and "boom" in result.detail
-    )
+    assert isinstance(result, Rejected) and result.reason is RejectReason.MALFORMED and "boom" in result.detail
 
 
 @settings(max_examples=500)
@@ -553,9 +539,7 @@ def test_decoder_never_raises(frame_id: int, data: bytes, ext: bool, rtr: bool, 
 @given(st.sampled_from([0x050, 0x100, 0x101, 0x110, 0x300, 0x301]), st.binary(min_size=8, max_size=8))
 def test_random_payloads_are_accepted_only_if_valid(frame_id: int, data: bytes) -> None:
     result = Decoder().decode(frame_id, data)
-    name = {0x050: "CTRL_CMD", 0x100: "YAW_FEEDBACK", 0x101: "RUDDER_CMD", 0x110: "YAW_SETPOINT"}.get(
-        frame_id
-    )
+    name = {0x050: "CTRL_CMD", 0x100: "YAW_FEEDBACK", 0x101: "RUDDER_CMD", 0x110: "YAW_SETPOINT"}.get(frame_id)
     if name is not None:
         assert isinstance(result, Accepted) == e2e_p02_check(data, dbc.e2e_data_ids(name), length=8) or (
             isinstance(result, Rejected) and result.reason is RejectReason.OUT_OF_RANGE

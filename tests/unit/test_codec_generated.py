@@ -53,8 +53,10 @@ def _same(a: Accepted | Rejected, b: Accepted | Rejected) -> bool:
     if a != b or type(a) is not type(b):
         return False
     if isinstance(a, Accepted):
-        return all(type(getattr(a.message, f)) is type(getattr(b.message, f))  # type: ignore[union-attr]
-                   for f in a.message.__dataclass_fields__)
+        return all(
+            type(getattr(a.message, f)) is type(getattr(b.message, f))  # type: ignore[union-attr]
+            for f in a.message.__dataclass_fields__
+        )
     return True
 
 
@@ -91,8 +93,9 @@ def test_every_payload_of_the_corpus_unpacks_as_cantools_unpacks_it(corpus: list
                 outside += 1
                 continue
             want = spec.from_signals(values)  # type: ignore[arg-type]
-            assert got == want and all(type(getattr(got, f)) is type(getattr(want, f))
-                                       for f in want.__dataclass_fields__), (spec.name, payload.hex())
+            assert got == want and all(
+                type(getattr(got, f)) is type(getattr(want, f)) for f in want.__dataclass_fields__
+            ), (spec.name, payload.hex())
     assert outside > 10_000  # the refusals are exercised, not only the acceptances
 
 
@@ -199,5 +202,6 @@ def test_a_rejected_frame_names_the_physical_value_as_before() -> None:
     e2e_p02_protect(data, dbc.e2e_data_ids("RUDDER_CMD"), length=8, increment_counter=False)
     for decoder in (Decoder(), Decoder(generated=False)):
         result = decoder.decode(frame.arbitration_id, bytes(data))
-        assert result == Rejected(RejectReason.OUT_OF_RANGE, frame.arbitration_id,
-                                  "RUDDER_CMD.RUDDER_3 = -40.96 outside [-40.95, 40.95] deg")
+        assert result == Rejected(
+            RejectReason.OUT_OF_RANGE, frame.arbitration_id, "RUDDER_CMD.RUDDER_3 = -40.96 outside [-40.95, 40.95] deg"
+        )

@@ -177,10 +177,11 @@ def test_a_bool_where_a_number_belongs_is_its_integer_value() -> None:
     assert codec.signal_problem("X", dbc.signal("CTRL_CMD", "MODE_REQ"), True) is None
     problem = codec.signal_problem("X", dbc.signal("CTRL_CMD", "MODE_REQ"), 1.5)
     assert problem == (RejectReason.OUT_OF_RANGE, "X.MODE_REQ = 1.5 is not an integer")
-    assert codec.signal_problem("X", dbc.signal("CTRL_CMD", "MODE_REQ"), "1") == (RejectReason.MALFORMED,
-                                                                                 "X.MODE_REQ = '1' is not a number")
-    assert encode_frame(PlantStatus(1.0, PlantFault(0), True, 3)) == encode_frame(PlantStatus(1.0, PlantFault(0), 1,
-                                                                                              3))
+    assert codec.signal_problem("X", dbc.signal("CTRL_CMD", "MODE_REQ"), "1") == (
+        RejectReason.MALFORMED,
+        "X.MODE_REQ = '1' is not a number",
+    )
+    assert encode_frame(PlantStatus(1.0, PlantFault(0), True, 3)) == encode_frame(PlantStatus(1.0, PlantFault(0), 1, 3))
 
 
 def test_the_range_tolerance_edges_are_inclusive() -> None:
@@ -204,16 +205,24 @@ def test_the_range_tolerance_edges_are_inclusive() -> None:
 def test_out_of_range_details_name_the_range_and_the_unit_if_any() -> None:
     overruns = dbc.signal("CTRL_STATUS", "OVERRUNS")
     assert codec.signal_problem("CTRL_STATUS", overruns, 2048) == (
-        RejectReason.OUT_OF_RANGE, "CTRL_STATUS.OVERRUNS = 2048 outside [0, 2047]")  # no unit: nothing after it
+        RejectReason.OUT_OF_RANGE,
+        "CTRL_STATUS.OVERRUNS = 2048 outside [0, 2047]",
+    )  # no unit: nothing after it
     rudder = dbc.signal("RUDDER_CMD", "RUDDER_1")
     assert codec.signal_problem("RUDDER_CMD", rudder, -41) == (
-        RejectReason.OUT_OF_RANGE, "RUDDER_CMD.RUDDER_1 = -41 outside [-40.95, 40.95] deg")
+        RejectReason.OUT_OF_RANGE,
+        "RUDDER_CMD.RUDDER_1 = -41 outside [-40.95, 40.95] deg",
+    )
 
 
 def test_to_and_from_signals() -> None:
     spec = spec_of(RudderCmd)
-    assert spec.to_signals(RudderCmd((1.0, 2.0, 3.0, 4.0))) == {"RUDDER_1": 1.0, "RUDDER_2": 2.0, "RUDDER_3": 3.0,
-                                                                 "RUDDER_4": 4.0}
+    assert spec.to_signals(RudderCmd((1.0, 2.0, 3.0, 4.0))) == {
+        "RUDDER_1": 1.0,
+        "RUDDER_2": 2.0,
+        "RUDDER_3": 3.0,
+        "RUDDER_4": 4.0,
+    }
     with pytest.raises(ValueError, match=r"RudderCmd\.rudder_deg needs 4 values, got 5"):
         spec.to_signals(RudderCmd((1.0,) * 5))  # type: ignore[arg-type]
     values = spec_of(CtrlCmd).to_signals(CtrlCmd(ModeReq.ARM, Law.SMC, Reference.B))
@@ -221,8 +230,9 @@ def test_to_and_from_signals() -> None:
     st = spec_of(PlantStatus).from_signals({"SIM_TIME": 1.5, "ACTIVE_FAULTS": 5, "LOCKSTEP": 1, "PLANT_STEP": 7.0})
     assert st == PlantStatus(1.5, PlantFault.DROP | PlantFault.STUCK_RUDDER, True, 7)
     assert type(st.lockstep) is bool and type(st.plant_step) is int and type(st.active_faults) is PlantFault
-    cmd = spec_of(CtrlCmd).from_signals({"MODE_REQ": 2, "LAW": 3, "REFERENCE": 4, "CTRL_CMD_CRC": 9,
-                                         "CTRL_CMD_COUNTER": 3})
+    cmd = spec_of(CtrlCmd).from_signals(
+        {"MODE_REQ": 2, "LAW": 3, "REFERENCE": 4, "CTRL_CMD_CRC": 9, "CTRL_CMD_COUNTER": 3}
+    )
     assert cmd == CtrlCmd(ModeReq.TRACK, Law.SMC_SMOOTH, Reference.D) and type(cmd.law) is Law
 
 
@@ -230,7 +240,9 @@ def test_problem_names_the_first_invalid_value() -> None:
     spec = spec_of(YawSetpoint)
     assert spec.problem({"YAW_REF": 1.0, "YAW_RATE_REF": 2.0, "YAW_ACC_REF": 3.0}) is None
     assert spec.problem({"YAW_REF": 1.0, "YAW_RATE_REF": math.nan, "YAW_ACC_REF": 1e9}) == (
-        RejectReason.NOT_FINITE, "YAW_SETPOINT.YAW_RATE_REF = nan is not finite")
+        RejectReason.NOT_FINITE,
+        "YAW_SETPOINT.YAW_RATE_REF = nan is not finite",
+    )
 
 
 def test_unsupported_field_types_are_refused() -> None:
@@ -246,8 +258,11 @@ def test_representable_ranges_of_the_raw_bits() -> None:
     assert codec._representable(dbc.signal("RUDDER_CMD", "RUDDER_1")) == pytest.approx((-40.96, 40.95))
     assert codec._representable(dbc.signal("CTRL_STATUS", "OVERRUNS")) == (0, 2047)
     assert codec._representable(dbc.signal("CTRL_CMD", "REFERENCE")) == (0, 7)
-    db = cantools.database.load_string(DBC_TEXT.replace("(0.01,0) [-40.95|40.95]", "(-0.01,1) [-40.95|40.95]", 1)
-                                       + '\nSIG_VALTYPE_ 769 SIM_TIME : 1;\n', strict=False)
+    db = cantools.database.load_string(
+        DBC_TEXT.replace("(0.01,0) [-40.95|40.95]", "(-0.01,1) [-40.95|40.95]", 1)
+        + "\nSIG_VALTYPE_ 769 SIM_TIME : 1;\n",
+        strict=False,
+    )
     negative = db.get_message_by_name("RUDDER_CMD").get_signal_by_name("RUDDER_1")
     assert codec._representable(negative) == pytest.approx((1 - 40.95, 1 + 40.96))  # a negative scale flips it
     floating = db.get_message_by_name("PLANT_STATUS").get_signal_by_name("SIM_TIME")
@@ -263,11 +278,14 @@ def test_an_enumeration_with_a_gap_is_checked_against_its_val_table(monkeypatch:
     """A contract whose CTRL_CMD.LAW has 2 bits and lists no 2: its 2 bits and [0, 3] carry a 2 that has no VAL_
     entry, so the decoder checks LAW though its range is the raw range (without the gap it would not)."""
     two_bits = DBC_TEXT.replace("SG_ LAW : 18|3@1+ (1,0) [0|4]", "SG_ LAW : 18|2@1+ (1,0) [0|3]", 1).replace(
-        ' 3 "SMC_SMOOTH" 4 "TDE_PREVIEW" ;', ' 3 "SMC_SMOOTH" ;', 1)
+        ' 3 "SMC_SMOOTH" 4 "TDE_PREVIEW" ;', ' 3 "SMC_SMOOTH" ;', 1
+    )
     _with_contract(monkeypatch, two_bits)
     assert "LAW" not in {c[0] for c in codec._spec(CtrlCmd).decode_checks}  # no gap: the raw range is the range
-    _with_contract(monkeypatch, two_bits.replace('VAL_ 80 LAW 0 "TDE_ISMC" 1 "SMC" 2 "TDE_ISMC_SMOOTH" ',
-                                                 'VAL_ 80 LAW 0 "TDE_ISMC" 1 "SMC" '))
+    _with_contract(
+        monkeypatch,
+        two_bits.replace('VAL_ 80 LAW 0 "TDE_ISMC" 1 "SMC" 2 "TDE_ISMC_SMOOTH" ', 'VAL_ 80 LAW 0 "TDE_ISMC" 1 "SMC" '),
+    )
     spec = codec._spec(CtrlCmd)
     checks = {c[0]: c[3] for c in spec.decode_checks}
     assert checks == {"MODE_REQ": None, "LAW": frozenset({0, 1, 3}), "REFERENCE": None}
@@ -295,8 +313,9 @@ def test_an_enumeration_that_starts_above_zero_has_no_gap(monkeypatch: pytest.Mo
     for outside in (0, 5):
         with pytest.raises(KeyError):
             convert(outside)
-    _with_contract(monkeypatch, DBC_TEXT.replace("SG_ FAULTS : 3|8@1+ (1,0) [0|63]", "SG_ FAULTS : 3|8@1+ (1,0) "
-                                                 "[1|63]"))
+    _with_contract(
+        monkeypatch, DBC_TEXT.replace("SG_ FAULTS : 3|8@1+ (1,0) [0|63]", "SG_ FAULTS : 3|8@1+ (1,0) [1|63]")
+    )
     status = codec._spec(CtrlStatus)
     flags = status.converters[[f for f, _ in status.fields].index("faults")]
     assert flags(1) == CtrlFault.FEEDBACK_TIMEOUT and flags(63) == CtrlFault(63)
@@ -329,7 +348,8 @@ def test_a_float_signal_is_always_checked(monkeypatch: pytest.MonkeyPatch) -> No
     nan = bytearray(8)
     nan[0:4] = bytes.fromhex("0000c07f")  # a float32 NaN, little endian
     assert spec.decoded_problem(spec.dbc_message.decode(bytes(nan), decode_choices=False, scaling=True))[0] is (
-        RejectReason.NOT_FINITE)
+        RejectReason.NOT_FINITE
+    )
 
 
 def test_the_specs_are_indexed_by_class_name_and_id() -> None:
@@ -339,14 +359,14 @@ def test_the_specs_are_indexed_by_class_name_and_id() -> None:
         s = spec_of(cls)
         assert spec_of(message_name(cls)) is s and by_id[s.frame_id] is s and s.cls is cls
         assert s.protected == (dbc.e2e_data_ids(s.name) is not None) and s.data_ids == dbc.e2e_data_ids(s.name)
-        assert (s.crc, s.counter) == ((dbc.crc_signal(s.name), dbc.counter_signal(s.name)) if s.protected else
-                                      ("", ""))
+        assert (s.crc, s.counter) == ((dbc.crc_signal(s.name), dbc.counter_signal(s.name)) if s.protected else ("", ""))
     assert spec_of(SAMPLES[0]) is spec_of(CtrlCmd)
     with pytest.raises(KeyError, match="no message 'NOPE' in the contract"):
         spec_of("NOPE")
 
 
 # --- counters and the shells ---------------------------------------------------------------------------------
+
 
 def test_frame_counter_and_sequence_delta() -> None:
     enc = Encoder()
@@ -406,8 +426,9 @@ def test_the_counter_window_to_the_frame(max_delta: int) -> None:
             assert isinstance(result, Accepted) and result.lost_frames == delta - 1 == dec.lost_frames
         else:
             assert result.reason is RejectReason.COUNTER_JUMP  # type: ignore[union-attr]
-            assert f"counter jumped by {delta} (max {max_delta}); the next frame after it resynchronises" in \
-                result.detail  # type: ignore[union-attr]
+            assert (
+                f"counter jumped by {delta} (max {max_delta}); the next frame after it resynchronises" in result.detail
+            )  # type: ignore[union-attr]
             assert result.frame_id == dbc.frame_id("YAW_SETPOINT")  # type: ignore[union-attr]
             # the jump is remembered: the same frame again is stale, the next one resynchronises
             again = dec.decode(*raw_frame("YAW_SETPOINT", (5 + delta) % 16))
@@ -446,13 +467,16 @@ def test_a_rejected_frame_does_not_move_the_reference() -> None:
     assert isinstance(result, Accepted) and result.lost_frames == 1
 
 
-@pytest.mark.parametrize(("kwargs", "reason", "detail"), [
-    ({"is_error": True}, RejectReason.ERROR_FRAME, "CAN error frame"),
-    ({"is_remote": True}, RejectReason.REMOTE_FRAME, "remote frames are not used"),
-    ({"is_extended_id": True}, RejectReason.EXTENDED_ID, "29-bit id 0x00000110; contract is 11-bit only"),
-    ({"is_fd": True}, RejectReason.FD_FRAME, "CAN FD frame on id 0x110; contract is classical CAN"),
-    ({"dlc": 7}, RejectReason.WRONG_LENGTH, "YAW_SETPOINT: DLC 7 with 8 data bytes, expected DLC 8"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "reason", "detail"),
+    [
+        ({"is_error": True}, RejectReason.ERROR_FRAME, "CAN error frame"),
+        ({"is_remote": True}, RejectReason.REMOTE_FRAME, "remote frames are not used"),
+        ({"is_extended_id": True}, RejectReason.EXTENDED_ID, "29-bit id 0x00000110; contract is 11-bit only"),
+        ({"is_fd": True}, RejectReason.FD_FRAME, "CAN FD frame on id 0x110; contract is classical CAN"),
+        ({"dlc": 7}, RejectReason.WRONG_LENGTH, "YAW_SETPOINT: DLC 7 with 8 data bytes, expected DLC 8"),
+    ],
+)
 def test_frame_level_rejections_in_order(kwargs: dict[str, object], reason: RejectReason, detail: str) -> None:
     fid, data = raw_frame("YAW_SETPOINT", 1)
     dec = Decoder()
@@ -464,10 +488,12 @@ def test_frame_level_rejections_in_order(kwargs: dict[str, object], reason: Reje
 def test_can_messages_are_decoded_with_their_flags() -> None:
     fid, data = raw_frame("YAW_SETPOINT", 1)
     dec = Decoder()
-    for kwargs, reason in (({"is_error_frame": True}, RejectReason.ERROR_FRAME),
-                           ({"is_remote_frame": True}, RejectReason.REMOTE_FRAME),
-                           ({"is_extended_id": True}, RejectReason.EXTENDED_ID),
-                           ({"is_fd": True}, RejectReason.FD_FRAME)):
+    for kwargs, reason in (
+        ({"is_error_frame": True}, RejectReason.ERROR_FRAME),
+        ({"is_remote_frame": True}, RejectReason.REMOTE_FRAME),
+        ({"is_extended_id": True}, RejectReason.EXTENDED_ID),
+        ({"is_fd": True}, RejectReason.FD_FRAME),
+    ):
         frame = can.Message(arbitration_id=fid, data=data, **{"is_extended_id": False, **kwargs})
         assert dec.decode_can(frame).reason is reason  # type: ignore[union-attr]
     short = can.Message(arbitration_id=fid, data=data[:6], is_extended_id=False)
@@ -502,5 +528,6 @@ def test_a_frame_that_makes_the_decoder_raise_is_malformed_counted_and_named() -
     assert result.detail.startswith("TypeError: ")
     no_id = types.SimpleNamespace(data=data)
     assert dec.decode_can(no_id) == Rejected(  # type: ignore[arg-type]
-        RejectReason.MALFORMED, -1, "AttributeError: 'types.SimpleNamespace' object has no attribute 'arbitration_id'")
+        RejectReason.MALFORMED, -1, "AttributeError: 'types.SimpleNamespace' object has no attribute 'arbitration_id'"
+    )
     assert dec.rejections == {RejectReason.MALFORMED: 2}

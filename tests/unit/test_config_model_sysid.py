@@ -21,8 +21,11 @@ def test_the_model_defaults_are_the_papers_nominal_model() -> None:
 
 def test_k_must_be_non_zero_and_says_so() -> None:
     assert KEYS["k_deg_s2_per_deg"].allowed() == "non-zero number in [-1000, 1000] 1/s²"
-    with pytest.raises(ConfigError, match=r"\[model\] k_deg_s2_per_deg = 0.0: allowed range is non-zero number in "
-                                          r"\[-1000, 1000\] 1/s²"):
+    with pytest.raises(
+        ConfigError,
+        match=r"\[model\] k_deg_s2_per_deg = 0.0: allowed range is non-zero number in "
+        r"\[-1000, 1000\] 1/s²",
+    ):
         check("k_deg_s2_per_deg", 0.0)
     assert check("k_deg_s2_per_deg", 1e-9) == 1e-9 and check("q_per_s", 0.0) == 0.0  # only K divides
 
@@ -46,18 +49,27 @@ def test_describe_derives_the_smooth_design_from_the_configured_k() -> None:
 
 def test_the_configured_excitation() -> None:
     assert ControllerSettings().sysid_excitation() is None
-    s = build(sysid_signal="prbs", sysid_amplitude_deg=2.0, sysid_f_start_hz=0.1, sysid_f_end_hz=10.0,
-              sysid_duration_s=30.0)
+    s = build(
+        sysid_signal="prbs", sysid_amplitude_deg=2.0, sysid_f_start_hz=0.1, sysid_f_end_hz=10.0, sysid_duration_s=30.0
+    )
     assert s.sysid_excitation() == Excitation("prbs", 2.0, 0.1, 10.0, 30.0)
 
 
-@pytest.mark.parametrize(("overrides", "message"), [
-    ({"sysid_amplitude_deg": 6.0}, r"\[sysid\] sysid_amplitude_deg = 6 is above sysid_max_amplitude_deg = 5: "
-                                   r"allowed range is \(0, 5\] deg"),
-    ({"sysid_f_start_hz": 6.0}, r"\[sysid\] sysid_f_start_hz = 6 is above sysid_f_end_hz = 5"),
-    ({"rate_hz": 8.0, "feedback_timeout_ms": 500.0},
-     r"\[sysid\] sysid_f_end_hz = 5 is above half of rate_hz = 8 .*allowed range is \(0, 4\] Hz"),
-])
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (
+            {"sysid_amplitude_deg": 6.0},
+            r"\[sysid\] sysid_amplitude_deg = 6 is above sysid_max_amplitude_deg = 5: "
+            r"allowed range is \(0, 5\] deg",
+        ),
+        ({"sysid_f_start_hz": 6.0}, r"\[sysid\] sysid_f_start_hz = 6 is above sysid_f_end_hz = 5"),
+        (
+            {"rate_hz": 8.0, "feedback_timeout_ms": 500.0},
+            r"\[sysid\] sysid_f_end_hz = 5 is above half of rate_hz = 8 .*allowed range is \(0, 4\] Hz",
+        ),
+    ],
+)
 def test_a_configured_excitation_the_controller_cannot_run_is_refused(overrides: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         build(sysid_signal="chirp", **overrides)
@@ -73,8 +85,14 @@ def test_the_sysid_ranges_are_the_dbc_signals() -> None:
 
 def test_the_controllers_sysid_flag_sets_the_sysid_keys() -> None:
     keys = sysid_spec("multisine:amplitude_deg=3,duration_s=12,start_s=4")
-    assert keys == {"sysid_signal": "multisine", "sysid_amplitude_deg": 3.0, "sysid_f_start_hz": 0.05,
-                    "sysid_f_end_hz": 5.0, "sysid_duration_s": 12.0, "sysid_start_s": 4.0}
+    assert keys == {
+        "sysid_signal": "multisine",
+        "sysid_amplitude_deg": 3.0,
+        "sysid_f_start_hz": 0.05,
+        "sysid_f_end_hz": 5.0,
+        "sysid_duration_s": 12.0,
+        "sysid_start_s": 4.0,
+    }
     s = build(**keys)
     assert s.sysid_excitation() == Excitation("multisine", 3.0, 0.05, 5.0, 12.0) and s.sysid_start_s == 4.0
     with pytest.raises(ConfigError, match=r"\[sysid\] sysid_duration_s = 500.0: allowed range is \(0, 409.5\] s"):

@@ -45,15 +45,19 @@ def test_each_range_boundary_is_inclusive_or_exclusive_as_declared(key: Key) -> 
             check(key.name, _above(key))
     else:
         assert check(key.name, math.inf) == math.inf
-    with pytest.raises(ConfigError, match=where + ("nan: must be a whole number" if key.kind is int else
-                                                  "nan: allowed range")):
+    with pytest.raises(
+        ConfigError, match=where + ("nan: must be a whole number" if key.kind is int else "nan: allowed range")
+    ):
         check(key.name, math.nan)
 
 
 @pytest.mark.parametrize("key", [k for k in NUMERIC if k.kind is int], ids=lambda k: k.name)
 def test_integer_keys_refuse_fractions_and_take_whole_floats(key: Key) -> None:
-    with pytest.raises(ConfigError, match=rf"\[{key.section}\] {key.name} = {key.low + 0.5}: must be a whole number, "
-                                          rf"allowed whole number in \[{key.low:g}, {key.high:g}\]"):
+    with pytest.raises(
+        ConfigError,
+        match=rf"\[{key.section}\] {key.name} = {key.low + 0.5}: must be a whole number, "
+        rf"allowed whole number in \[{key.low:g}, {key.high:g}\]",
+    ):
         check(key.name, key.low + 0.5)
     got = check(key.name, float(key.low + 1))
     assert got == key.low + 1 and type(got) is int
@@ -82,8 +86,9 @@ def test_numbers_given_as_text_are_read() -> None:
 @pytest.mark.parametrize(("name", "value"), [("law", "pid"), ("law", "TDE-ISMC"), ("timing", "cron"), ("law", 1)])
 def test_choices_refuse_anything_else(name: str, value: object) -> None:
     key = KEYS[name]
-    with pytest.raises(ConfigError, match=rf"\[controller\] {name} = {value!r}: allowed values are "
-                                          + ", ".join(key.choices)):
+    with pytest.raises(
+        ConfigError, match=rf"\[controller\] {name} = {value!r}: allowed values are " + ", ".join(key.choices)
+    ):
         check(name, value)
 
 
@@ -104,8 +109,11 @@ def test_cpu_lists_are_whole_cpu_numbers_in_range_sorted_once_each() -> None:
     assert check("cpu_affinity", [3, 1, 3, 0]) == (0, 1, 3)
     assert check("cpu_affinity", (1023,)) == (1023,) and check("cpu_affinity", []) == ()
     for value in ([1024], [-1], [1.0], [True], "0", 3, [0, "1"], None):
-        with pytest.raises(ConfigError, match=r"\[realtime\] cpu_affinity = .*: allowed a list of CPU numbers in "
-                                              r"\[0, 1023\], \[\] for any CPU"):
+        with pytest.raises(
+            ConfigError,
+            match=r"\[realtime\] cpu_affinity = .*: allowed a list of CPU numbers in "
+            r"\[0, 1023\], \[\] for any CPU",
+        ):
             check("cpu_affinity", value)
 
 
@@ -125,10 +133,17 @@ def test_the_key_table_is_the_settings_fields_with_their_declared_kinds() -> Non
     assert list(table) == [f.name for f in dataclasses.fields(ControllerSettings)] == list(KEYS)
     assert table == KEYS
     kinds = {name: key.kind for name, key in table.items()}
-    assert (kinds["law"], kinds["timing"], kinds["rate_hz"], kinds["recovery_frames"], kinds["mlockall"],
-            kinds["cpu_affinity"]) == (str, str, float, int, bool, tuple)
-    assert table["recovery_frames"] == Key("recovery_frames", "controller", table["recovery_frames"].doc, kind=int,
-                                           low=1, high=10000)
+    assert (
+        kinds["law"],
+        kinds["timing"],
+        kinds["rate_hz"],
+        kinds["recovery_frames"],
+        kinds["mlockall"],
+        kinds["cpu_affinity"],
+    ) == (str, str, float, int, bool, tuple)
+    assert table["recovery_frames"] == Key(
+        "recovery_frames", "controller", table["recovery_frames"].doc, kind=int, low=1, high=10000
+    )
     assert table["rudder_limit_deg"].low_open and not table["rate_hz"].low_open
 
 
@@ -140,6 +155,7 @@ def test_a_key_declaration_carries_its_default_section_doc_and_spec() -> None:
 
 # --- files -----------------------------------------------------------------------------------------------------
 
+
 def test_a_file_is_read_into_flat_keys(tmp_path: Path) -> None:
     f = tmp_path / "c.toml"
     f.write_text('[controller]\nrate_hz = 500\nlaw = "smc"\n[realtime]\ncpu_affinity = [1]\n[gains]\nk_i = 0.5\n')
@@ -150,19 +166,31 @@ def test_a_file_is_read_into_flat_keys(tmp_path: Path) -> None:
     assert build() == ControllerSettings()
 
 
-@pytest.mark.parametrize(("text", "message"), [
-    ("[controller]\nrate_hz = \n", r"config file .*c\.toml is not valid TOML: "),
-    ("[other]\nx = 1\n", r"unknown section \[other\] in .*c\.toml: allowed are controller, realtime, limits, model, "
-                         r"gains, smooth, preview, sysid"),
-    ("controller = 5\n", r"controller = 5 in .*c\.toml: controller must be a section \[controller\] of keys, not a "
-                         r"value"),
-    ("[limits]\nrate_hz = 100\n", r"unknown key 'rate_hz' in \[limits\] of .*c\.toml \(it belongs in "
-                                  r"\[controller\]\)"),
-    ("[controller]\nspeed = 3\n", r"unknown key 'speed' in \[controller\] of .*c\.toml$"),
-    ("[controller]\nrecovery_frames = 2.5\n", r"\[controller\] recovery_frames = 2\.5: must be a whole number"),
-    ("[controller]\nrate_hz = \"fast\"\n", r"\[controller\] rate_hz = 'fast': must be a number"),
-    ("[gains]\nk_i = -1\n", r"\[gains\] k_i = -1: allowed range is \[0, 1e\+06\] 1/s²"),
-])
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[controller]\nrate_hz = \n", r"config file .*c\.toml is not valid TOML: "),
+        (
+            "[other]\nx = 1\n",
+            r"unknown section \[other\] in .*c\.toml: allowed are controller, realtime, limits, model, "
+            r"gains, smooth, preview, sysid",
+        ),
+        (
+            "controller = 5\n",
+            r"controller = 5 in .*c\.toml: controller must be a section \[controller\] of keys, not a "
+            r"value",
+        ),
+        (
+            "[limits]\nrate_hz = 100\n",
+            r"unknown key 'rate_hz' in \[limits\] of .*c\.toml \(it belongs in "
+            r"\[controller\]\)",
+        ),
+        ("[controller]\nspeed = 3\n", r"unknown key 'speed' in \[controller\] of .*c\.toml$"),
+        ("[controller]\nrecovery_frames = 2.5\n", r"\[controller\] recovery_frames = 2\.5: must be a whole number"),
+        ('[controller]\nrate_hz = "fast"\n', r"\[controller\] rate_hz = 'fast': must be a number"),
+        ("[gains]\nk_i = -1\n", r"\[gains\] k_i = -1: allowed range is \[0, 1e\+06\] 1/s²"),
+    ],
+)
 def test_each_file_refusal_names_the_file_or_key(tmp_path: Path, text: str, message: str) -> None:
     f = tmp_path / "c.toml"
     f.write_text(text, encoding="utf-8")
@@ -170,8 +198,9 @@ def test_each_file_refusal_names_the_file_or_key(tmp_path: Path, text: str, mess
         build(f)
 
 
-def test_missing_directory_binary_and_unreadable_files_are_named(tmp_path: Path,
-                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+def test_missing_directory_binary_and_unreadable_files_are_named(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     with pytest.raises(ConfigError, match=r"config file .*nope\.toml does not exist"):
         load_toml(tmp_path / "nope.toml")
     with pytest.raises(ConfigError, match=r"config file .* is a directory, not a TOML file"):
@@ -191,13 +220,17 @@ def test_missing_directory_binary_and_unreadable_files_are_named(tmp_path: Path,
 
 def test_the_timeout_must_be_at_least_one_period() -> None:
     assert build(rate_hz=25.0, feedback_timeout_ms=40.0).feedback_timeout_ms == 40.0  # exactly one period
-    with pytest.raises(ConfigError, match=r"\[controller\] feedback_timeout_ms = 39\.9 is shorter than one period at "
-                                          r"rate_hz = 25 \(40 ms\): every tick would time out; allowed range is "
-                                          r"\[one period, 60000\] ms"):
+    with pytest.raises(
+        ConfigError,
+        match=r"\[controller\] feedback_timeout_ms = 39\.9 is shorter than one period at "
+        r"rate_hz = 25 \(40 ms\): every tick would time out; allowed range is "
+        r"\[one period, 60000\] ms",
+    ):
         build(rate_hz=25.0, feedback_timeout_ms=39.9)
 
 
 # --- what the settings make -------------------------------------------------------------------------------------
+
 
 def test_describe_lists_every_key_with_its_unit_and_the_derived_design() -> None:
     s = build(rate_hz=500.0, cpu_affinity=[2])
@@ -214,7 +247,8 @@ def test_describe_lists_every_key_with_its_unit_and_the_derived_design() -> None
 def test_toml_values_read_back_as_themselves(value: object) -> None:
     got = tomllib.loads(f"x = {config._toml_value(value)}")["x"]
     assert got == (list(value) if isinstance(value, tuple) else value) and type(got) is (
-        list if isinstance(value, tuple | list) else type(value))
+        list if isinstance(value, tuple | list) else type(value)
+    )
 
 
 def test_a_value_without_a_toml_form_is_refused() -> None:
@@ -225,8 +259,15 @@ def test_a_value_without_a_toml_form_is_refused() -> None:
 def test_the_rendered_file_reads_back_as_the_settings_it_was_rendered_from() -> None:
     s = build(rate_hz=500.0, law="smc", cpu_affinity=[1, 2], mlockall=True, rudder_rate_limit_deg_s="inf")
     text = config.render_toml(s)
-    uncommented = "\n".join(line[2:] if line.startswith("# ") and " = " in line and not line.startswith("# allowed")
-                            and line[2:].split(" = ")[0] in KEYS else line for line in text.splitlines())
+    uncommented = "\n".join(
+        line[2:]
+        if line.startswith("# ")
+        and " = " in line
+        and not line.startswith("# allowed")
+        and line[2:].split(" = ")[0] in KEYS
+        else line
+        for line in text.splitlines()
+    )
     assert build(**load_toml_text(uncommented)) == s
     assert config.render_toml() == config.render_toml(ControllerSettings())
     for section in config.SECTIONS:
@@ -245,8 +286,16 @@ def load_toml_text(text: str) -> dict[str, object]:
 def test_make_law_builds_each_law_with_these_gains(law: str) -> None:
     s = build(k_sigma=2.0, k_i=0.25, k_n=0.5, k_s=3.0, k_dot=4.0, tde_filter_s=0.5, rate_hz=500.0)
     made = s.make_law(law)
-    assert type(made).__name__ == {"tde-ismc": "TdeIsmc", "smc": "Smc", "tde-ismc-smooth": "TdeIsmcSmooth",
-                                   "smc-smooth": "SmcSmooth", "tde-preview": "TdePreview"}[law]
+    assert (
+        type(made).__name__
+        == {
+            "tde-ismc": "TdeIsmc",
+            "smc": "Smc",
+            "tde-ismc-smooth": "TdeIsmcSmooth",
+            "smc-smooth": "SmcSmooth",
+            "tde-preview": "TdePreview",
+        }[law]
+    )
     assert made.dt_s == 0.002 and s.make_law(law, dt_s=0.01).dt_s == 0.01
     if law == "tde-ismc":
         assert (made.gains.k_sigma, made.gains.k_i, made.gains.k_n, made.tde_filter_s) == (2.0, 0.25, 0.5, 0.5)
@@ -260,11 +309,27 @@ def test_make_law_refuses_an_unknown_law() -> None:
 
 
 def test_smooth_design_and_limits_come_from_the_settings() -> None:
-    s = build(rudder_limit_deg=20.0, rudder_rate_limit_deg_s=100.0, rudder_lag_s=0.5, feedback_delay_samples=2,
-              yaw_noise_deg=0.02, yaw_rate_noise_deg_s=0.1, lag_inversion=3.0, separation=4.0, rho_margin=5.0)
+    s = build(
+        rudder_limit_deg=20.0,
+        rudder_rate_limit_deg_s=100.0,
+        rudder_lag_s=0.5,
+        feedback_delay_samples=2,
+        yaw_noise_deg=0.02,
+        yaw_rate_noise_deg_s=0.1,
+        lag_inversion=3.0,
+        separation=4.0,
+        rho_margin=5.0,
+    )
     d = s.smooth_design()
-    assert (d.rudder_lag_s, d.feedback_delay_samples, d.yaw_noise_deg, d.yaw_rate_noise_deg_s, d.lag_inversion,
-            d.separation, d.rho_margin) == (0.5, 2, 0.02, 0.1, 3.0, 4.0, 5.0)
+    assert (
+        d.rudder_lag_s,
+        d.feedback_delay_samples,
+        d.yaw_noise_deg,
+        d.yaw_rate_noise_deg_s,
+        d.lag_inversion,
+        d.separation,
+        d.rho_margin,
+    ) == (0.5, 2, 0.02, 0.1, 3.0, 4.0, 5.0)
     assert dataclasses.astuple(d)[2] == 20.0  # the deflection bound is the rudder limit
     assert s.rudder_limits() == RudderLimits(20.0, 100.0, 0.0)
     assert s.rudder_limits(resolution_deg=0.01) == RudderLimits(20.0, 100.0, 0.01)

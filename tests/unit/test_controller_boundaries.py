@@ -56,8 +56,13 @@ class Harness:
 
     def __init__(self, autostart: bool = False, **overrides: object) -> None:
         values: dict[str, object] = dict(
-            rate_hz=RATE_HZ, feedback_timeout_ms=ms(TIMEOUT_TICKS), e2e_window_ms=ms(E2E_WINDOW_TICKS),
-            bus_error_window_ms=ms(BUS_WINDOW_TICKS), setpoint_timeout_ms=ms(SETPOINT_TICKS), law="tde-ismc")
+            rate_hz=RATE_HZ,
+            feedback_timeout_ms=ms(TIMEOUT_TICKS),
+            e2e_window_ms=ms(E2E_WINDOW_TICKS),
+            bus_error_window_ms=ms(BUS_WINDOW_TICKS),
+            setpoint_timeout_ms=ms(SETPOINT_TICKS),
+            law="tde-ismc",
+        )
         values.update(overrides)
         self.settings = config.build(**values)  # type: ignore[arg-type]
         self.core = ControllerCore(self.settings, autostart=autostart, start_s=t(0))
@@ -69,15 +74,17 @@ class Harness:
         return t(self.k)
 
     # frames (each at the time of the coming tick)
-    def feedback(self, yaw: float = 0.0, rate: float = 0.0, status: FeedbackStatus = VALID,
-                 lost: int = 0) -> YawFeedback | None:
+    def feedback(
+        self, yaw: float = 0.0, rate: float = 0.0, status: FeedbackStatus = VALID, lost: int = 0
+    ) -> YawFeedback | None:
         return self.core.on_frame(Accepted(YawFeedback(yaw, rate, status), lost, FB_ID), t(self.k + 1))
 
     def setpoint(self, yaw: float = 10.0, rate: float = 0.0, acc: float = 0.0) -> None:
         assert self.core.on_frame(Accepted(YawSetpoint(yaw, rate, acc), 0, SP_ID), t(self.k + 1)) is None
 
-    def cmd(self, mode: ModeReq = ModeReq.TRACK, law: Law = Law.TDE_ISMC,
-            reference: Reference = Reference.SETPOINT) -> None:
+    def cmd(
+        self, mode: ModeReq = ModeReq.TRACK, law: Law = Law.TDE_ISMC, reference: Reference = Reference.SETPOINT
+    ) -> None:
         assert self.core.on_frame(Accepted(CtrlCmd(mode, law, reference), 0, CMD_ID), t(self.k + 1)) is None
 
     def reject(self, reason: RejectReason, frame_id: int = FB_ID) -> None:
@@ -110,6 +117,7 @@ def statuses(reports) -> list[CtrlStatus]:
 
 
 # --- the feedback timeout -------------------------------------------------------------------------------------
+
 
 def test_failsafe_exactly_one_tick_after_the_timeout_never_before() -> None:
     """Last feedback at tick k: TRACKING up to and including k + timeout (age == timeout is no timeout yet),
@@ -178,6 +186,7 @@ def test_no_feedback_ever_is_a_timeout_from_the_first_tick() -> None:
 
 # --- recovery ---------------------------------------------------------------------------------------------
 
+
 def _failsafe_by_timeout(h: Harness) -> None:
     h.track()
     while h.step(feedback=False).state is not CtrlState.FAILSAFE:
@@ -206,8 +215,11 @@ def test_an_e2e_error_or_invalid_frame_on_the_feedback_restarts_the_recovery_cou
     if breaker == "invalid":
         h.feedback(status=FeedbackStatus.YAW_VALID)
     else:
-        h.reject({"crc": RejectReason.CRC_MISMATCH, "stale": RejectReason.STALE_COUNTER,
-                  "jump": RejectReason.COUNTER_JUMP}[breaker])
+        h.reject(
+            {"crc": RejectReason.CRC_MISMATCH, "stale": RejectReason.STALE_COUNTER, "jump": RejectReason.COUNTER_JUMP}[
+                breaker
+            ]
+        )
     assert h.core.valid_streak == 0
     assert h.tick().state is CtrlState.FAILSAFE
     assert h.step().state is CtrlState.FAILSAFE
@@ -227,8 +239,12 @@ def test_errors_that_are_not_e2e_or_on_other_frames_keep_the_recovery_count() ->
     assert h.core.valid_streak == 2
     assert h.step().state is CtrlState.TRACKING
     assert len(h.core.e2e._times) == 1
-    assert h.core.rejections == {RejectReason.UNKNOWN_ID: 1, RejectReason.WRONG_LENGTH: 1,
-                                 RejectReason.OUT_OF_RANGE: 1, RejectReason.CRC_MISMATCH: 1}
+    assert h.core.rejections == {
+        RejectReason.UNKNOWN_ID: 1,
+        RejectReason.WRONG_LENGTH: 1,
+        RejectReason.OUT_OF_RANGE: 1,
+        RejectReason.CRC_MISMATCH: 1,
+    }
 
 
 def test_recovery_counts_only_frames_received_after_the_fault() -> None:
@@ -272,6 +288,7 @@ def test_recovery_waits_for_the_fault_to_clear() -> None:
 
 # --- the E2E and bus-error bursts --------------------------------------------------------------------------
 
+
 def test_e2e_burst_at_exactly_the_threshold_and_the_window_expires_to_the_tick() -> None:
     """e2e_burst errors inside the window make a burst (not one fewer); each error stays in the window for
     exactly its length (age == window still counts) and leaves it on the next tick."""
@@ -298,7 +315,7 @@ def test_burst_monitor_window_boundary_and_threshold() -> None:
     assert not m.burst(1.0)
     m.add(1.25)
     assert m.burst(1.25) and m.burst(1.5)  # age of the first exactly the window: still inside
-    assert not m.burst(1.5 + 2 ** -20)
+    assert not m.burst(1.5 + 2**-20)
     assert list(m._times) == [1.25]  # expired events are dropped, the rest kept
     m.add(1.5)
     assert m.burst(1.75) and not m.burst(1.875)
@@ -346,6 +363,7 @@ def test_simultaneous_faults_are_all_active() -> None:
 
 # --- the setpoint timeout -----------------------------------------------------------------------------------
 
+
 def test_setpoint_fresh_up_to_its_timeout_then_the_last_yaw_is_held() -> None:
     h = Harness()
     h.track()
@@ -377,6 +395,7 @@ def test_without_any_setpoint_the_measured_yaw_at_the_loss_is_held() -> None:
 
 # --- generated references -------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("reference", [Reference.A, Reference.C, Reference.D])
 def test_generated_reference_runs_on_the_time_since_tracking_began(reference: Reference) -> None:
     h = Harness()
@@ -396,8 +415,10 @@ def test_generated_reference_runs_on_the_time_since_tracking_began(reference: Re
 
 # --- what goes out: the law, the limits, CTRL_STATUS ------------------------------------------------------------
 
-def _shadow_run(law: str, script: list[tuple[float, float, tuple[float, float, float] | None]],
-                **overrides: object) -> None:
+
+def _shadow_run(
+    law: str, script: list[tuple[float, float, tuple[float, float, float] | None]], **overrides: object
+) -> None:
     """Drive the core with ``script`` (yaw, rate, setpoint or None) and a shadow law fed the inputs the contract
     names: the feedback, the reference, the command last sent and whether a limit changed it."""
     h = Harness(law=law, **overrides)
@@ -535,9 +556,20 @@ def test_transitions_every_state_and_disarm_from_each() -> None:
     h.cmd(ModeReq.DISARM)
     assert h.step(feedback=False).state is CtrlState.DISARMED  # DISARM wins over a fault
     assert h.step(feedback=False).state is CtrlState.DISARMED
-    assert [s.name for s in h.core.states_seen] == ["BOOT", "DISARMED", "ARMED", "DISARMED", "ARMED", "TRACKING",
-                                                    "ARMED", "TRACKING", "DISARMED", "ARMED", "FAILSAFE",
-                                                    "DISARMED"]
+    assert [s.name for s in h.core.states_seen] == [
+        "BOOT",
+        "DISARMED",
+        "ARMED",
+        "DISARMED",
+        "ARMED",
+        "TRACKING",
+        "ARMED",
+        "TRACKING",
+        "DISARMED",
+        "ARMED",
+        "FAILSAFE",
+        "DISARMED",
+    ]
     assert h.core.transition_count == 11 == len(h.core.transitions)
 
 
@@ -545,8 +577,10 @@ def test_a_track_request_with_a_fault_arms_but_never_tracks() -> None:
     h = Harness()
     h.cmd(ModeReq.TRACK)
     r = h.tick()
-    assert r.state is CtrlState.ARMED and h.core.transitions == [(CtrlState.BOOT, CtrlState.DISARMED),
-                                                                   (CtrlState.DISARMED, CtrlState.ARMED)]
+    assert r.state is CtrlState.ARMED and h.core.transitions == [
+        (CtrlState.BOOT, CtrlState.DISARMED),
+        (CtrlState.DISARMED, CtrlState.ARMED),
+    ]
     assert h.tick().state is CtrlState.FAILSAFE
 
 
@@ -567,8 +601,8 @@ def test_status_every_status_period_and_what_it_latches() -> None:
     assert (first.overruns, first.max_lateness_us, first.rejected_frames) == (0, 0, 0)
     h.core.on_overrun(2)
     h.core.on_overrun(3)
-    h.core.on_lateness(2 ** -12)  # 244.140625 us
-    h.core.on_lateness(2 ** -13)
+    h.core.on_lateness(2**-12)  # 244.140625 us
+    h.core.on_lateness(2**-13)
     h.core.on_id_conflict(h.now)
     h.reject(RejectReason.UNKNOWN_ID, 0x7AB)
     h.feedback(lost=1)
@@ -593,8 +627,9 @@ def test_status_every_status_period_and_what_it_latches() -> None:
     assert fourth.max_lateness_us == 999
 
 
-@pytest.mark.parametrize(("rate_hz", "period_ms", "every"), [(1000.0, None, 20), (1024.0, 1000.0, 1024),
-                                                            (1024.0, ms(3), 3)])
+@pytest.mark.parametrize(
+    ("rate_hz", "period_ms", "every"), [(1000.0, None, 20), (1024.0, 1000.0, 1024), (1024.0, ms(3), 3)]
+)
 def test_status_cadence_is_its_period_in_ticks(rate_hz: float, period_ms: float | None, every: int) -> None:
     """The default is the DBC cycle time of CTRL_STATUS (20 ms)."""
     settings = config.build(rate_hz=rate_hz, status_period_ms=period_ms)
@@ -610,7 +645,7 @@ def test_status_every_tick_when_its_period_is_one_tick() -> None:
 
 def test_status_counters_saturate_at_their_dbc_range() -> None:
     h = Harness()
-    h.core.on_overrun(10 ** 6)
+    h.core.on_overrun(10**6)
     h.core.on_lateness(10.0)
     for _ in range(5000):
         h.reject(RejectReason.UNKNOWN_ID, 0x7AB)
@@ -688,6 +723,7 @@ def test_id_conflicts_are_counted_and_judge_nothing() -> None:
 
 # --- replays on the feedback path (the lockstep partner steps once per genuine sample) --------------------------
 
+
 def _feedback_step_run(replays_after: dict[int, list[int]], n: int = 120) -> tuple[list[float], ControllerCore]:
     """A lockstep run on the exact clock without a bus: genuine YAW_FEEDBACK frames 0..n-1 through the controller's
     decoder, one step per valid feedback (as ``ControllerNode.run_feedback``); after genuine frame j the frames
@@ -696,8 +732,7 @@ def _feedback_step_run(replays_after: dict[int, list[int]], n: int = 120) -> tup
     h = Harness()
     h.cmd(ModeReq.TRACK, Law.TDE_ISMC, Reference.C)
     encoder, decoder = Encoder(), Decoder()
-    frames = [encoder.encode(YawFeedback(2.0 * math.sin(0.05 * j), 0.1 * math.cos(0.05 * j), VALID))
-              for j in range(n)]
+    frames = [encoder.encode(YawFeedback(2.0 * math.sin(0.05 * j), 0.1 * math.cos(0.05 * j), VALID)) for j in range(n)]
     commands: list[float] = []
 
     def deliver(frame_id: int, data: bytes) -> None:

@@ -18,8 +18,15 @@ DURATION_TICKS = 512  # 0.5 s on the 1/1024 s clock
 
 
 class SysidHarness(Harness):
-    def sysid(self, request_id: int = 1, signal: SysidSignal = CHIRP, amplitude: float = 2.0, f_start: float = 0.5,
-              f_end: float = 20.0, duration_s: float = DURATION_TICKS / 1024) -> None:
+    def sysid(
+        self,
+        request_id: int = 1,
+        signal: SysidSignal = CHIRP,
+        amplitude: float = 2.0,
+        f_start: float = 0.5,
+        f_end: float = 20.0,
+        duration_s: float = DURATION_TICKS / 1024,
+    ) -> None:
         msg = SysidCmd(request_id, signal, amplitude, f_start, f_end, duration_s)
         assert self.core.on_frame(Accepted(msg, 0, SYSID_ID), self.t_next) is None
 
@@ -196,8 +203,9 @@ def test_the_amplitude_is_capped_at_the_configured_limit() -> None:
     assert h.core.sysid == excitation(amplitude=1.5)
 
 
-@pytest.mark.parametrize(("field", "value"), [("f_end", 600.0), ("amplitude", 0.0), ("duration_s", 0.0),
-                                              ("f_start", 30.0)])
+@pytest.mark.parametrize(
+    ("field", "value"), [("f_end", 600.0), ("amplitude", 0.0), ("duration_s", 0.0), ("f_start", 30.0)]
+)
 def test_a_request_it_cannot_run_is_refused_and_counted(field: str, value: float) -> None:
     h = harness()
     h.tracking()
@@ -235,8 +243,14 @@ def test_ctrl_status_shows_it_while_it_runs_and_in_the_status_after_a_short_one(
 
 def test_the_configured_excitation_starts_after_its_seconds_of_tracking_once_per_run() -> None:
     start_ticks = 100
-    h = harness(sysid_signal="chirp", sysid_start_s=start_ticks / 1024, sysid_duration_s=64 / 1024,
-                sysid_amplitude_deg=2.0, sysid_f_start_hz=0.5, sysid_f_end_hz=20.0)
+    h = harness(
+        sysid_signal="chirp",
+        sysid_start_s=start_ticks / 1024,
+        sysid_duration_s=64 / 1024,
+        sysid_amplitude_deg=2.0,
+        sysid_f_start_hz=0.5,
+        sysid_f_end_hz=20.0,
+    )
     h.cmd(ModeReq.ARM)
     for _ in range(300):  # not outside TRACKING, however long
         h.step()

@@ -170,9 +170,7 @@ def test_units() -> None:
         ("CTRL_STATUS", "LAW", Law),
     ],
 )
-def test_enum_signals_have_val_tables_matching_the_python_enums(
-    message: str, signal: str, enum: type
-) -> None:
+def test_enum_signals_have_val_tables_matching_the_python_enums(message: str, signal: str, enum: type) -> None:
     choices = dbc.signal(message, signal).choices
     assert choices is not None
     assert {k: str(v) for k, v in choices.items()} == {e.value: e.name for e in enum}  # type: ignore[attr-defined]
@@ -180,9 +178,7 @@ def test_enum_signals_have_val_tables_matching_the_python_enums(
 
 
 def test_only_enumerations_have_val_tables() -> None:
-    with_choices = {
-        (m.name, s.name) for m in dbc.database().messages for s in m.signals if s.choices
-    }
+    with_choices = {(m.name, s.name) for m in dbc.database().messages for s in m.signals if s.choices}
     assert with_choices == {
         ("CTRL_CMD", "MODE_REQ"),
         ("CTRL_CMD", "LAW"),
@@ -237,9 +233,7 @@ def test_e2e_attribute_definition_and_lists() -> None:
         ids = dbc.e2e_data_ids(name)
         assert ids is not None and len(ids) == 16 and len(set(ids)) == 16
         assert list(ids) == [(frame_id + 17 * k) % 256 for k in range(16)]  # the documented rule
-        crc, counter = (
-            dbc.signal(name, s) for s in (dbc.crc_signal(name), dbc.counter_signal(name))
-        )
+        crc, counter = (dbc.signal(name, s) for s in (dbc.crc_signal(name), dbc.counter_signal(name)))
         assert (crc.start, crc.length, counter.start, counter.length) == (0, 8, 8, 4)
         lists[name] = ids
     for k in range(16):  # no two messages share a DataID for the same counter value
@@ -255,14 +249,9 @@ def test_parse_data_ids_rejects_bad_lists(bad: str) -> None:
 def test_dbc_path_env_override(tmp_path: Path) -> None:
     copy = tmp_path / "other.dbc"
     copy.write_text(DBC.read_text())
-    code = (
-        "from firmware_py.wire import dbc; print(dbc.dbc_path()); "
-        "print(len(dbc.database().messages))"
-    )
+    code = "from firmware_py.wire import dbc; print(dbc.dbc_path()); print(len(dbc.database().messages))"
     env = {**os.environ, "DUAV_DBC": str(copy)}
-    proc = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, check=True
-    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, check=True)
     assert proc.stdout.split() == [str(copy), "7"]
 
 
@@ -300,8 +289,14 @@ def test_docs_are_generated_from_the_dbc() -> None:
 
 
 def test_bit_names_and_choices_are_read_from_the_dbc() -> None:
-    assert dbc.bit_names("CTRL_STATUS", "FAULTS") == {"FEEDBACK_TIMEOUT": 1, "E2E_ERROR": 2, "OVERRUN": 4,
-                                                       "SATURATED": 8, "BUS_ERROR": 16, "ID_CONFLICT": 32}
+    assert dbc.bit_names("CTRL_STATUS", "FAULTS") == {
+        "FEEDBACK_TIMEOUT": 1,
+        "E2E_ERROR": 2,
+        "OVERRUN": 4,
+        "SATURATED": 8,
+        "BUS_ERROR": 16,
+        "ID_CONFLICT": 32,
+    }
     assert dbc.choices("CTRL_CMD", "REFERENCE") == {"SETPOINT": 0, "A": 1, "B": 2, "C": 3, "D": 4}
     with pytest.raises(ValueError, match="no VAL_ table"):
         dbc.choices("CTRL_STATUS", "FAULTS")
@@ -312,6 +307,11 @@ def test_bit_names_and_choices_are_read_from_the_dbc() -> None:
 
 def test_a_missing_contract_is_named(tmp_path: Path) -> None:
     env = {**os.environ, "DUAV_DBC": str(tmp_path / "nowhere.dbc")}
-    proc = subprocess.run([sys.executable, "-c", "from firmware_py.wire import dbc; dbc.database()"],
-                          capture_output=True, text=True, env=env, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "-c", "from firmware_py.wire import dbc; dbc.database()"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+    )
     assert proc.returncode != 0 and "nowhere.dbc does not exist" in proc.stderr

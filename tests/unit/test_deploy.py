@@ -83,9 +83,13 @@ def verify(tmp_path: Path, unit_text: str, stub_programs: list[str]) -> tuple[in
     unit.parent.mkdir(parents=True, exist_ok=True)
     unit.write_text(unit_text)
     # --recursive-errors=no: judge this unit, not the host's; --man=no: no man-db needed for Documentation=.
-    proc = subprocess.run([SYSTEMD_ANALYZE, "verify", f"--root={root}", "--man=no", "--recursive-errors=no",
-                           str(unit)], capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "SYSTEMD_LOG_LEVEL": "info", "SYSTEMD_LOG_COLOR": "0"})
+    proc = subprocess.run(
+        [SYSTEMD_ANALYZE, "verify", f"--root={root}", "--man=no", "--recursive-errors=no", str(unit)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "SYSTEMD_LOG_LEVEL": "info", "SYSTEMD_LOG_COLOR": "0"},
+    )
     return proc.returncode, (proc.stdout + proc.stderr).strip()
 
 
@@ -173,12 +177,18 @@ def networkd_complaints(tmp_path: Path, text: str) -> list[str]:
     "Enumeration completed" ends the wait. Nothing outside the namespaces is touched."""
     src = tmp_path / NETWORK.name
     src.write_text(text)
-    script = ("mount -t tmpfs tmpfs /etc/systemd && mkdir /etc/systemd/network && "
-              f"cp {src} /etc/systemd/network/ && mount -t tmpfs tmpfs /run && mkdir /run/systemd && "
-              f"exec {NETWORKD}")
-    proc = subprocess.Popen(["unshare", "--mount", "--net", "--propagation", "private", "sh", "-c", script],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, "SYSTEMD_LOG_TARGET": "console", "SYSTEMD_LOG_LEVEL": "info"})
+    script = (
+        "mount -t tmpfs tmpfs /etc/systemd && mkdir /etc/systemd/network && "
+        f"cp {src} /etc/systemd/network/ && mount -t tmpfs tmpfs /run && mkdir /run/systemd && "
+        f"exec {NETWORKD}"
+    )
+    proc = subprocess.Popen(
+        ["unshare", "--mount", "--net", "--propagation", "private", "sh", "-c", script],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "SYSTEMD_LOG_TARGET": "console", "SYSTEMD_LOG_LEVEL": "info"},
+    )
     assert proc.stdout is not None
     killer = threading.Timer(60, proc.kill)  # a networkd that never gets there must not hang the suite
     killer.start()
@@ -231,7 +241,7 @@ def test_controller_toml_lists_every_key_at_its_default(tmp_path: Path) -> None:
     assert config.build(uncommented) == config.ControllerSettings()
     text = CONTROLLER_TOML.read_text()
     for key in flat:  # each key carries its unit or allowed values right above it
-        block = text[:text.index(f"# {key} = ")].splitlines()[-2:]
+        block = text[: text.index(f"# {key} = ")].splitlines()[-2:]
         assert block[0].startswith("# ") and "allowed: " in block[1] and "default: " in block[1], (key, block)
 
 
@@ -244,14 +254,24 @@ def test_check_config_on_the_shipped_file_and_on_a_bad_one(tmp_path: Path) -> No
     """Issue 13: --check-config on deploy/controller.toml exits 0; on rate_hz = -5 exits 2 naming the key and range."""
     import sys
 
-    ok = subprocess.run([sys.executable, "-m", "duav", "controller", "--check-config", str(CONTROLLER_TOML)],
-                        capture_output=True, text=True, cwd=REPO, timeout=60)
+    ok = subprocess.run(
+        [sys.executable, "-m", "duav", "controller", "--check-config", str(CONTROLLER_TOML)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=60,
+    )
     assert ok.returncode == 0, ok.stderr
     assert "[controller] rate_hz = 1000.0 Hz" in ok.stdout and "[limits] rudder_limit_deg = 35.0 deg" in ok.stdout
     bad = tmp_path / "bad.toml"
     bad.write_text("[controller]\nrate_hz = -5\n")
-    no = subprocess.run([sys.executable, "-m", "duav", "controller", "--check-config", str(bad)],
-                        capture_output=True, text=True, cwd=REPO, timeout=60)
+    no = subprocess.run(
+        [sys.executable, "-m", "duav", "controller", "--check-config", str(bad)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=60,
+    )
     assert no.returncode == 2 and "[controller] rate_hz = -5" in no.stderr and "[1, 10000] Hz" in no.stderr
     assert "Traceback" not in no.stderr and no.stdout == ""
 
@@ -264,9 +284,20 @@ EXPOSURE = re.compile(r"Overall exposure level for \S+: (\d+\.\d+) ")
 def exposure(path: Path) -> tuple[float, int]:
     """``systemd-analyze security --offline=true`` of a unit file (systemd 252 reviews the file itself, no running
     manager needed): its overall exposure level, and the exit status with ``--threshold`` at EXPOSURE_LIMIT."""
-    proc = subprocess.run([SYSTEMD_ANALYZE, "security", "--offline=true", f"--threshold={EXPOSURE_LIMIT * 10:.0f}",
-                           "--no-pager", str(path)], capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "SYSTEMD_LOG_COLOR": "0", "SYSTEMD_COLORS": "0"})
+    proc = subprocess.run(
+        [
+            SYSTEMD_ANALYZE,
+            "security",
+            "--offline=true",
+            f"--threshold={EXPOSURE_LIMIT * 10:.0f}",
+            "--no-pager",
+            str(path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "SYSTEMD_LOG_COLOR": "0", "SYSTEMD_COLORS": "0"},
+    )
     found = EXPOSURE.search(proc.stdout + proc.stderr)
     assert found, f"no exposure level in systemd-analyze's output (exit {proc.returncode}):\n{proc.stdout[-800:]}"
     return float(found.group(1)), proc.returncode

@@ -74,11 +74,29 @@ def _output(section: dict, tmp_path: Path) -> object:
     argv = section["check"].split()
     if "{log}" in argv:  # a recording to score: a short lockstep run of its own
         log = tmp_path / "run.log"
-        subprocess.run([sys.executable, "-m", "duav", "hil", "--interface", "virtual", "--lockstep", "--law", "smc",
-                        "--duration", "0.2", "--log", str(log)], check=True, capture_output=True, cwd=ROOT, timeout=300)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "duav",
+                "hil",
+                "--interface",
+                "virtual",
+                "--lockstep",
+                "--law",
+                "smc",
+                "--duration",
+                "0.2",
+                "--log",
+                str(log),
+            ],
+            check=True,
+            capture_output=True,
+            cwd=ROOT,
+            timeout=300,
+        )
         argv = [str(log) if a == "{log}" else a for a in argv]
-    out = subprocess.run([sys.executable, "-m", "duav", *argv], capture_output=True, text=True, cwd=ROOT,
-                         timeout=600)
+    out = subprocess.run([sys.executable, "-m", "duav", *argv], capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     return json.loads(out.stdout)
 
@@ -94,8 +112,11 @@ def test_the_json_keys_page_lists_exactly_what_each_command_prints(command: str,
     listed = {key: _pattern(key) for key in section["keys"]}
     unlisted = sorted(k for k in seen if not any(p.fullmatch(k) for p in listed.values()))
     assert not unlisted, f"duav {command} --json prints keys docs/json-keys.toml does not list: {unlisted}"
-    absent = sorted(key for key, p in listed.items()
-                    if "<" not in key and not key.endswith(".*") and not any(p.fullmatch(k) for k in seen))
+    absent = sorted(
+        key
+        for key, p in listed.items()
+        if "<" not in key and not key.endswith(".*") and not any(p.fullmatch(k) for k in seen)
+    )
     assert not absent, f"docs/json-keys.toml lists keys duav {command} --json does not print: {absent}"
     for key, (unit, meaning) in section["keys"].items():
         assert unit and meaning, key
@@ -119,15 +140,27 @@ def _stored_tables() -> list[tuple[str, list[str], str, str, list[tuple[str, str
             options = dict(re.findall(r"^:(\w+): (.*)$", block, flags=re.M))
             if "stored" in options:
                 body = [ln for ln in block.splitlines() if ln and not ln.startswith(":")]
-                found.append((page.name, [n.strip() for n in options["stored"].split(",")], options.get("rows", ""),
-                              options.get("where", ""), duav_docs.parse_columns(body)))
+                found.append(
+                    (
+                        page.name,
+                        [n.strip() for n in options["stored"].split(",")],
+                        options.get("rows", ""),
+                        options.get("where", ""),
+                        duav_docs.parse_columns(body),
+                    )
+                )
     return found
 
 
 def test_every_stored_run_is_the_command_its_page_names_and_holds_every_figure_the_page_shows() -> None:
     tables = _stored_tables()
-    assert {n for _, names, *_ in tables for n in names} >= {"robustness-seed0", "bound", "bench",
-                                                            "identify-montecarlo", "identify-lockstep"}
+    assert {n for _, names, *_ in tables for n in names} >= {
+        "robustness-seed0",
+        "bound",
+        "bench",
+        "identify-montecarlo",
+        "identify-lockstep",
+    }
     for path in sorted(stored_figures.FIGURES.glob("*.json")):
         record = json.loads(path.read_text())
         assert record["name"] == path.stem and path.stem in stored_figures.COMMANDS, path
@@ -141,8 +174,15 @@ def test_every_stored_run_is_the_command_its_page_names_and_holds_every_figure_t
             for key, row in pairs:  # every cell the page renders is a value of the stored --json
                 for header, path, fmt in columns:
                     value = key if path == "#" else duav_docs.dig(row, path)
-                    want = ("-" if value is None else ("yes" if value else "no") if isinstance(value, bool)
-                            else " → ".join(map(str, value)) if isinstance(value, list) else format(value, fmt))
+                    want = (
+                        "-"
+                        if value is None
+                        else ("yes" if value else "no")
+                        if isinstance(value, bool)
+                        else " → ".join(map(str, value))
+                        if isinstance(value, list)
+                        else format(value, fmt)
+                    )
                     assert duav_docs.cell(key, row, path, fmt) == want, (page, name, header)
 
 
@@ -152,8 +192,7 @@ def test_the_stored_robustness_figures_are_what_the_command_prints_now() -> None
     record = stored_figures.load("robustness-seed0")
     argv = list(stored_figures.COMMANDS["robustness-seed0"][0])
     argv[argv.index("--law") + 1] = "tde-ismc-smooth"
-    out = subprocess.run([sys.executable, "-m", "duav", *argv], capture_output=True, text=True, cwd=ROOT,
-                         timeout=600)
+    out = subprocess.run([sys.executable, "-m", "duav", *argv], capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     now = json.loads(out.stdout)
     stored = next(r for r in record["output"] if r["law"] == "tde-ismc-smooth")
@@ -189,6 +228,7 @@ def test_the_readme_is_short_and_names_the_two_commands() -> None:
 def test_duav_version_is_the_package_metadata() -> None:
     from importlib import metadata
 
-    out = subprocess.run([sys.executable, "-m", "duav", "--version"], capture_output=True, text=True, cwd=ROOT,
-                         timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "duav", "--version"], capture_output=True, text=True, cwd=ROOT, timeout=120
+    )
     assert out.returncode == 0 and out.stdout.strip() == f"duav {metadata.version('duav')}"

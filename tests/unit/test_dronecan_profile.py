@@ -34,11 +34,16 @@ def test_the_command_types_are_the_dsdl_constants() -> None:
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.tuples(RUDDER, RUDDER, RUDDER, RUDDER), st.sampled_from(["unitless", "position"]),
-       st.permutations([7, 8, 9, 10]), st.integers(1, 127), st.integers(0, 31))
-def test_an_array_command_is_read_by_dronecan_as_the_rudders(rudders: tuple[float, float, float, float],
-                                                             command_type: str, ids: list[int], node: int,
-                                                             tid: int) -> None:
+@given(
+    st.tuples(RUDDER, RUDDER, RUDDER, RUDDER),
+    st.sampled_from(["unitless", "position"]),
+    st.permutations([7, 8, 9, 10]),
+    st.integers(1, 127),
+    st.integers(0, 31),
+)
+def test_an_array_command_is_read_by_dronecan_as_the_rudders(
+    rudders: tuple[float, float, float, float], command_type: str, ids: list[int], node: int, tid: int
+) -> None:
     commander = profile.ActuatorCommander(node, tuple(ids), command_type, transfer_id=tid)  # type: ignore[arg-type]
     frames = commander.frames(RudderCmd(rudders))
     assert len(frames) == 3 and commander.transfer_id == (tid + 1) % 32
@@ -49,15 +54,23 @@ def test_an_array_command_is_read_by_dronecan_as_the_rudders(rudders: tuple[floa
     assert {c.command_type for c in commands} == {profile.COMMAND_TYPES[command_type]}
     scale = 35.0 if command_type == "unitless" else 180.0 / math.pi
     for c, want in zip(commands, rudders, strict=True):  # float16: a relative step of 2**-11 (half of it rounding)
-        assert c.command_value * scale == pytest.approx(want, rel=2 ** -10, abs=1e-6 * scale)
-    back = commander.rudder_deg([{"actuator_id": c.actuator_id, "command_value": c.command_value}
-                                 for c in commands])
-    assert back == pytest.approx(rudders, rel=2 ** -10, abs=1e-6 * scale)
+        assert c.command_value * scale == pytest.approx(want, rel=2**-10, abs=1e-6 * scale)
+    back = commander.rudder_deg([{"actuator_id": c.actuator_id, "command_value": c.command_value} for c in commands])
+    assert back == pytest.approx(rudders, rel=2**-10, abs=1e-6 * scale)
 
 
-@pytest.mark.parametrize("bad", [dict(node_id=0), dict(node_id=128), dict(actuator_ids=(1, 2, 2, 4)),
-                                 dict(actuator_ids=(1, 2, 3)), dict(actuator_ids=(1, 2, 3, 256)),
-                                 dict(command_type="pwm"), dict(full_deflection_deg=0.0)])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(node_id=0),
+        dict(node_id=128),
+        dict(actuator_ids=(1, 2, 2, 4)),
+        dict(actuator_ids=(1, 2, 3)),
+        dict(actuator_ids=(1, 2, 3, 256)),
+        dict(command_type="pwm"),
+        dict(full_deflection_deg=0.0),
+    ],
+)
 def test_a_bad_actuator_configuration_is_refused(bad: dict[str, object]) -> None:
     kwargs: dict[str, object] = {"node_id": 20, **bad}
     with pytest.raises(ValueError):
@@ -67,8 +80,9 @@ def test_a_bad_actuator_configuration_is_refused(bad: dict[str, object]) -> None
 def _solution_by_dronecan(node: int, tid: int, q: list[float], rate_rad_s: float) -> tuple[int, list[bytes]]:
     """A Solution made by the dronecan package alone, as a third-party AHRS would send it."""
     msg = dronecan.uavcan.equipment.ahrs.Solution(orientation_xyzw=q, angular_velocity=[0.0, 0.0, rate_rad_s])
-    frames = dt.Transfer(transfer_id=tid, source_node_id=node, transfer_priority=transfer.PRIORITY_HIGH,
-                         payload=msg).to_frames()
+    frames = dt.Transfer(
+        transfer_id=tid, source_node_id=node, transfer_priority=transfer.PRIORITY_HIGH, payload=msg
+    ).to_frames()
     return frames[0].message_id, [bytes(f.bytes) for f in frames]
 
 
@@ -82,14 +96,15 @@ def _feed(rx: profile.AttitudeReceiver, can_id: int, frames: list[bytes]) -> Acc
 @given(st.floats(-179.0, 179.0), st.floats(-200.0, 200.0), st.integers(0, 31))
 def test_a_solution_from_a_dronecan_ahrs_is_the_yaw_feedback(yaw_deg: float, rate_deg_s: float, tid: int) -> None:
     half = math.radians(yaw_deg) / 2
-    can_id, frames = _solution_by_dronecan(30, tid, [0.0, 0.0, math.sin(half), math.cos(half)],
-                                           math.radians(rate_deg_s))
+    can_id, frames = _solution_by_dronecan(
+        30, tid, [0.0, 0.0, math.sin(half), math.cos(half)], math.radians(rate_deg_s)
+    )
     assert len(frames) == 5
     got = _feed(profile.AttitudeReceiver(30), can_id, frames)
     assert isinstance(got, Accepted)
     # float16 quaternion: the yaw within 0.1 deg; the rate to float16's relative step
     assert got.message.yaw_deg == pytest.approx(yaw_deg, abs=0.1)
-    assert got.message.yaw_rate_deg_s == pytest.approx(rate_deg_s, rel=2 ** -10, abs=1e-3)
+    assert got.message.yaw_rate_deg_s == pytest.approx(rate_deg_s, rel=2**-10, abs=1e-3)
     # and the plant's own encoder gives dronecan's bytes
     assert profile.ahrs_solution(30, yaw_deg, rate_deg_s, tid) == (can_id, frames)
 
@@ -154,8 +169,9 @@ def test_servo_status_is_read_by_dronecan_and_counted() -> None:
         assert math.isnan(theirs.force) and theirs.power_rating_pct == 127
         assert [rx.feed(can_id, f) for f in frames][-1] is not None
     assert rx.received == 4
-    assert [math.degrees(rx.positions_rad[a]) for a in (1, 2, 3, 4)] == pytest.approx([3.0, -4.5, 10.0, -35.0],
-                                                                                     rel=1e-3)
+    assert [math.degrees(rx.positions_rad[a]) for a in (1, 2, 3, 4)] == pytest.approx(
+        [3.0, -4.5, 10.0, -35.0], rel=1e-3
+    )
 
 
 def test_the_codec_is_generated_from_the_dsdl_not_the_package_objects() -> None:
@@ -168,8 +184,9 @@ def test_the_codec_is_generated_from_the_dsdl_not_the_package_objects() -> None:
 
 
 def _controller_link(every: float) -> profile.DroneCanLink:
-    return profile.DroneCanLink(profile.CONTROLLER, profile.LinkSettings(actuators=True, attitude=True,
-                                                                         actuator_every=every))
+    return profile.DroneCanLink(
+        profile.CONTROLLER, profile.LinkSettings(actuators=True, attitude=True, actuator_every=every)
+    )
 
 
 def test_the_array_command_goes_out_at_its_own_rate_and_neutral_at_once() -> None:
@@ -185,11 +202,12 @@ def test_the_array_command_goes_out_at_its_own_rate_and_neutral_at_once() -> Non
 
 def test_the_plant_link_reads_the_controller_link() -> None:
     ctrl = _controller_link(1.0)
-    plant = profile.DroneCanLink(profile.PLANT, profile.LinkSettings(actuators=True, attitude=True, ahrs_node_id=30,
-                                                                     status_every=2))
+    plant = profile.DroneCanLink(
+        profile.PLANT, profile.LinkSettings(actuators=True, attitude=True, ahrs_node_id=30, status_every=2)
+    )
     got = [plant.take(can_id, data) for can_id, data in ctrl.frames(RudderCmd((3.5, -3.5, 10.0, 0.0)))]
     assert isinstance(got[-1], Accepted)
-    assert got[-1].message.rudder_deg == pytest.approx((3.5, -3.5, 10.0, 0.0), abs=35 * 2 ** -11)
+    assert got[-1].message.rudder_deg == pytest.approx((3.5, -3.5, 10.0, 0.0), abs=35 * 2**-11)
     fb = [ctrl.take(can_id, data) for can_id, data in plant.frames(YawFeedback(12.0, -3.0, profile._VALID))]
     assert isinstance(fb[-1], Accepted) and fb[-1].message.yaw_deg == pytest.approx(12.0, abs=0.01)
     assert plant.servo_statuses() == [] and len(plant.servo_statuses()) == 8  # 4 servos x 2 frames, every 2nd
@@ -232,23 +250,32 @@ def test_node_status_at_1_hz_with_the_state_mapped_and_get_node_info_answered_to
     node_status = dronecan.uavcan.protocol.NodeStatus
     seen = []
     for k in due:
-        (can_id, data), = sent[k]
+        ((can_id, data),) = sent[k]
         got = _their_transfer(can_id, [data])
         assert got.source_node_id == 42 and got.data_type_id == 341
         p = got.payload
         seen.append((p.uptime_sec, p.health, p.mode, p.sub_mode, p.vendor_specific_status_code))
-    assert seen == [(0, node_status().HEALTH_OK, node_status().MODE_INITIALIZATION, 0, 0),
-                    (1, node_status().HEALTH_ERROR, node_status().MODE_OPERATIONAL, 4, 1),
-                    (2, node_status().HEALTH_WARNING, node_status().MODE_OPERATIONAL, 2, 8)]
+    assert seen == [
+        (0, node_status().HEALTH_OK, node_status().MODE_INITIALIZATION, 0, 0),
+        (1, node_status().HEALTH_ERROR, node_status().MODE_OPERATIONAL, 4, 1),
+        (2, node_status().HEALTH_WARNING, node_status().MODE_OPERATIONAL, 2, 8),
+    ]
     # a GetNodeInfo request from a dronecan client (node 100) to node 42
-    request = dt.Transfer(transfer_id=9, source_node_id=100, dest_node_id=42, service_not_message=True,
-                          request_not_response=True, transfer_priority=transfer.PRIORITY_MEDIUM,
-                          payload=dronecan.uavcan.protocol.GetNodeInfo.Request()).to_frames()
+    request = dt.Transfer(
+        transfer_id=9,
+        source_node_id=100,
+        dest_node_id=42,
+        service_not_message=True,
+        request_not_response=True,
+        transfer_priority=transfer.PRIORITY_MEDIUM,
+        payload=dronecan.uavcan.protocol.GetNodeInfo.Request(),
+    ).to_frames()
     for f in request:
         assert link.take(f.message_id, bytes(f.bytes)) is None
     reply = link.after(status(CtrlState.TRACKING))
-    assert reply and {can_id for can_id, _ in reply} == {transfer.service_id(transfer.PRIORITY_MEDIUM, 1, False, 100,
-                                                                                42)}
+    assert reply and {can_id for can_id, _ in reply} == {
+        transfer.service_id(transfer.PRIORITY_MEDIUM, 1, False, 100, 42)
+    }
     got = _their_transfer(reply[0][0], [d for _, d in reply])
     assert got.transfer_id == 9 and not got.request_not_response and got.dest_node_id == 100
     info = got.payload
@@ -267,8 +294,10 @@ def test_duav_decode_reads_dronecan_transfers_and_names_their_faults() -> None:
     can_id, frames = profile.ahrs_solution(30, 20.0, 1.5, 3)
     bad_id, bad = profile.ahrs_solution(30, 20.0, 1.5, 4)
     bad[1] = bytes((bad[1][0] ^ 1,)) + bad[1][1:]
-    log = [can.Message(arbitration_id=i, data=d, is_extended_id=True, timestamp=k * 1e-4)
-           for k, (i, d) in enumerate([(can_id, f) for f in frames] + [(bad_id, f) for f in bad])]
+    log = [
+        can.Message(arbitration_id=i, data=d, is_extended_id=True, timestamp=k * 1e-4)
+        for k, (i, d) in enumerate([(can_id, f) for f in frames] + [(bad_id, f) for f in bad])
+    ]
     rows = decode_frames(log)
     assert [r.verdict for r in rows] == ["in transfer"] * 4 + ["ok"] + ["in transfer"] * 4 + ["CRC_MISMATCH"]
     assert {r.name for r in rows} == {"Solution"}

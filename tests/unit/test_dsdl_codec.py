@@ -29,8 +29,10 @@ def _sides(name: str) -> list[tuple[str, dsdl.Codec, list[Any], bool, str | None
     t = dronecan.TYPENAMES[name]
     dt_ = dsdl.data_type(name)
     if dt_.is_service:
-        return [(name + ".Request", dt_.request, t.request_fields, t.request_union, "request"),  # type: ignore
-                (name + ".Response", dt_.response, t.response_fields, t.response_union, "response")]
+        return [
+            (name + ".Request", dt_.request, t.request_fields, t.request_union, "request"),  # type: ignore
+            (name + ".Response", dt_.response, t.response_fields, t.response_union, "response"),
+        ]
     return [(name, dt_.message, t.fields, t.union, None)]  # type: ignore[list-item]
 
 
@@ -45,8 +47,15 @@ def _float(bits: int) -> st.SearchStrategy[float]:
         # float16 rounding ties and subnormals: exact float16 values and their midpoints, plus anything
         halves = st.integers(0, 0x7BFF).map(lambda b: dsdl.f16_value(b))
         ties = st.integers(0, 0x7BFE).map(lambda b: (dsdl.f16_value(b) + dsdl.f16_value(b + 1)) / 2)
-        return st.one_of(st.floats(), halves, ties, ties.map(lambda v: -v), st.floats(-1e-4, 1e-4),
-                         st.floats(-70000.0, 70000.0), st.floats(width=32))
+        return st.one_of(
+            st.floats(),
+            halves,
+            ties,
+            ties.map(lambda v: -v),
+            st.floats(-1e-4, 1e-4),
+            st.floats(-70000.0, 70000.0),
+            st.floats(width=32),
+        )
     return st.floats()
 
 
@@ -67,8 +76,11 @@ def _strategy(t: Any) -> st.SearchStrategy[Any]:
         item = t.value_type
         if t.mode == dronecan_dsdl.ArrayType.MODE_STATIC:
             return st.lists(_strategy(item), min_size=t.max_size, max_size=t.max_size)
-        if (item.category == dronecan_dsdl.Type.CATEGORY_PRIMITIVE and item.bitlen == 8
-                and item.kind == PK.KIND_UNSIGNED_INT):
+        if (
+            item.category == dronecan_dsdl.Type.CATEGORY_PRIMITIVE
+            and item.bitlen == 8
+            and item.kind == PK.KIND_UNSIGNED_INT
+        ):
             return st.binary(max_size=t.max_size)
         return st.lists(_strategy(item), max_size=t.max_size)
     return _compound(t.fields, t.union)
@@ -165,8 +177,9 @@ def _payload_of(obj: Any) -> bytes:
 
 
 @pytest.mark.parametrize(("name", "codec", "fields", "union", "mode"), SIDES, ids=[s[0] for s in SIDES])
-def test_serialisation_equals_dronecan(name: str, codec: dsdl.Codec, fields: list[Any], union: bool,
-                                       mode: str | None) -> None:
+def test_serialisation_equals_dronecan(
+    name: str, codec: dsdl.Codec, fields: list[Any], union: bool, mode: str | None
+) -> None:
     @SETTINGS
     @given(_compound(fields, union))
     def check(value: dict[str, Any]) -> None:
@@ -199,7 +212,10 @@ def test_the_data_types_come_from_the_dsdl() -> None:
         t = dronecan.TYPENAMES[name]
         ours = dsdl.data_type(name)
         assert (ours.data_type_id, ours.signature, ours.crc_seed) == (
-            t.default_dtid, t.get_data_type_signature(), t.base_crc)
+            t.default_dtid,
+            t.get_data_type_signature(),
+            t.base_crc,
+        )
     assert dsdl.data_type("uavcan.equipment.actuator.ArrayCommand").constants == {}
     assert dsdl.data_type("uavcan.protocol.param.ExecuteOpcode").constants["OPCODE_ERASE"] == 1
 
@@ -215,10 +231,17 @@ def test_a_truncated_payload_is_refused() -> None:
 
 
 @SETTINGS
-@given(st.sampled_from([n for n in dsdl.PROFILE_TYPES if not dsdl.data_type(n).is_service]), st.data(),
-       st.integers(0, 31), st.integers(1, 127), st.integers(0, 31), st.integers(1, 6))
-def test_message_transfers_equal_dronecan(name: str, data: st.DataObject, priority: int, source: int,
-                                          first_tid: int, count: int) -> None:
+@given(
+    st.sampled_from([n for n in dsdl.PROFILE_TYPES if not dsdl.data_type(n).is_service]),
+    st.data(),
+    st.integers(0, 31),
+    st.integers(1, 127),
+    st.integers(0, 31),
+    st.integers(1, 6),
+)
+def test_message_transfers_equal_dronecan(
+    name: str, data: st.DataObject, priority: int, source: int, first_tid: int, count: int
+) -> None:
     """A sequence of transfers (transfer ids counting modulo 32 from ``first_tid``): identical frames, and each
     transfer is decoded by dronecan's transport and DSDL code to the values it was made of."""
     t = dronecan.TYPENAMES[name]
@@ -230,8 +253,12 @@ def test_message_transfers_equal_dronecan(name: str, data: st.DataObject, priori
         payload = ours.message.encode(value)  # type: ignore[union-attr]
         can_id = transfer.message_id(priority, ours.data_type_id, source)
         frames = transfer.frames(payload, tid, ours.crc_seed)
-        theirs = dt.Transfer(transfer_id=tid, source_node_id=source, transfer_priority=priority,
-                             payload=_theirs(name, None, t.fields, value)).to_frames()
+        theirs = dt.Transfer(
+            transfer_id=tid,
+            source_node_id=source,
+            transfer_priority=priority,
+            payload=_theirs(name, None, t.fields, value),
+        ).to_frames()
         assert [(f.message_id, bytes(f.bytes)) for f in theirs] == [(can_id, f) for f in frames]
         got = dt.Transfer()
         got.from_frames([dt.Frame(can_id, f) for f in frames])
@@ -246,8 +273,7 @@ def test_message_transfers_equal_dronecan(name: str, data: st.DataObject, priori
 
 @SETTINGS
 @given(st.integers(1, 127), st.integers(1, 127), st.booleans(), st.integers(0, 31), st.data())
-def test_service_transfers_equal_dronecan(source: int, dest: int, request: bool, tid: int,
-                                          data: st.DataObject) -> None:
+def test_service_transfers_equal_dronecan(source: int, dest: int, request: bool, tid: int, data: st.DataObject) -> None:
     name = data.draw(st.sampled_from([n for n in dsdl.PROFILE_TYPES if dsdl.data_type(n).is_service]))
     t = dronecan.TYPENAMES[name]
     ours = dsdl.data_type(name)
@@ -256,21 +282,36 @@ def test_service_transfers_equal_dronecan(source: int, dest: int, request: bool,
     codec = ours.request if request else ours.response
     payload = codec.encode(value)  # type: ignore[union-attr]
     can_id = transfer.service_id(transfer.PRIORITY_MEDIUM, ours.data_type_id, request, dest, source)
-    theirs = dt.Transfer(transfer_id=tid, source_node_id=source, dest_node_id=dest,
-                         transfer_priority=transfer.PRIORITY_MEDIUM, service_not_message=True,
-                         request_not_response=request,
-                         payload=_theirs(name, "request" if request else "response", fields, value)).to_frames()
+    theirs = dt.Transfer(
+        transfer_id=tid,
+        source_node_id=source,
+        dest_node_id=dest,
+        transfer_priority=transfer.PRIORITY_MEDIUM,
+        service_not_message=True,
+        request_not_response=request,
+        payload=_theirs(name, "request" if request else "response", fields, value),
+    ).to_frames()
     frames = transfer.frames(payload, tid, ours.crc_seed)
     assert [(f.message_id, bytes(f.bytes)) for f in theirs] == [(can_id, f) for f in frames]
     header = transfer.Header.of(can_id)
     assert (header.is_service, header.request, header.dest, header.source, header.data_type_id) == (
-        True, request, dest, source, ours.data_type_id)
+        True,
+        request,
+        dest,
+        source,
+        ours.data_type_id,
+    )
 
 
 def _array_command_frames(tid: int) -> tuple[int, list[bytes]]:
     ac = dsdl.data_type("uavcan.equipment.actuator.ArrayCommand")
-    payload = ac.message.encode({"commands": [  # type: ignore[union-attr]
-        {"actuator_id": k, "command_type": 1, "command_value": 0.1 * k - 0.15} for k in range(4)]})
+    payload = ac.message.encode(
+        {
+            "commands": [  # type: ignore[union-attr]
+                {"actuator_id": k, "command_type": 1, "command_value": 0.1 * k - 0.15} for k in range(4)
+            ]
+        }
+    )
     return transfer.message_id(transfer.PRIORITY_HIGH, ac.data_type_id, 20), transfer.frames(payload, tid, ac.crc_seed)
 
 
@@ -304,8 +345,7 @@ def test_toggle_transfer_id_and_start_faults_are_refused_by_both() -> None:
     can_id, frames = _array_command_frames(7)
     bad_toggle = [frames[0], frames[1][:-1] + bytes((frames[1][-1] ^ transfer.TOGGLE,)), frames[2]]
     bad_tid = [frames[0], frames[1][:-1] + bytes(((frames[1][-1] & ~0x1F) | 8,)), frames[2]]
-    for broken, fault in ((bad_toggle, transfer.TransferFault.TOGGLE),
-                          (bad_tid, transfer.TransferFault.TRANSFER_ID)):
+    for broken, fault in ((bad_toggle, transfer.TransferFault.TOGGLE), (bad_tid, transfer.TransferFault.TRANSFER_ID)):
         with pytest.raises(dt.TransferError):
             dt.Transfer().from_frames([dt.Frame(can_id, f) for f in broken])
         rx = _receiver()

@@ -83,18 +83,32 @@ PINNED = {
 # 52) are unused bits, YAW_FEEDBACK has none.
 SIGNAL_PATTERNS = {
     "RUDDER_CMD": {
-        (2, 8, 63), (3, 8, 63), (10, 8, 63), (11, 8, 63),  # RUDDER_4 sign bit: +-40.96 deg
-        (5, 9, 48), (7, 9, 48),  # RUDDER_3 raw bit 10: +-10.24 deg
-        (7, 11, 30), (15, 11, 30),  # RUDDER_2 raw bit 5: +-0.32 deg
-        (13, 9, 14), (15, 9, 14),  # RUDDER_1 raw bit 2: +-0.04 deg
+        (2, 8, 63),
+        (3, 8, 63),
+        (10, 8, 63),
+        (11, 8, 63),  # RUDDER_4 sign bit: +-40.96 deg
+        (5, 9, 48),
+        (7, 9, 48),  # RUDDER_3 raw bit 10: +-10.24 deg
+        (7, 11, 30),
+        (15, 11, 30),  # RUDDER_2 raw bit 5: +-0.32 deg
+        (13, 9, 14),
+        (15, 9, 14),  # RUDDER_1 raw bit 2: +-0.04 deg
     },
     "SYSID_CMD": {
-        (14, 8, 13), (15, 8, 13),  # SYSID_REQUEST_ID raw bit 1: another request id (a new excitation, or none)
-        (11, 10, 49), (15, 10, 49),  # SYSID_F_END raw bit 9: +-5.12 Hz
+        (14, 8, 13),
+        (15, 8, 13),  # SYSID_REQUEST_ID raw bit 1: another request id (a new excitation, or none)
+        (11, 10, 49),
+        (15, 10, 49),  # SYSID_F_END raw bit 9: +-5.12 Hz
     },
     "YAW_SETPOINT": {
-        (2, 8, 51), (3, 8, 51), (10, 8, 51), (11, 8, 51),  # YAW_ACC_REF raw bit 3: +-0.8 deg/s^2
-        (5, 9, 52), (7, 9, 52), (13, 9, 52), (15, 9, 52),  # YAW_ACC_REF raw bit 4: +-1.6 deg/s^2
+        (2, 8, 51),
+        (3, 8, 51),
+        (10, 8, 51),
+        (11, 8, 51),  # YAW_ACC_REF raw bit 3: +-0.8 deg/s^2
+        (5, 9, 52),
+        (7, 9, 52),
+        (13, 9, 52),
+        (15, 9, 52),  # YAW_ACC_REF raw bit 4: +-1.6 deg/s^2
     },
 }
 
@@ -135,8 +149,9 @@ def application_signals(msg: Message) -> list[str]:
 
 
 def application_bits(msg: Message) -> frozenset[int]:
-    return frozenset(b for s in msg.signals if s.name in application_signals(msg)
-                     for b in range(s.start, s.start + s.length))
+    return frozenset(
+        b for s in msg.signals if s.name in application_signals(msg) for b in range(s.start, s.start + s.length)
+    )
 
 
 def frame(msg: Message, values: dict[str, float], counter: int) -> bytes:

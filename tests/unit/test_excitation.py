@@ -59,8 +59,13 @@ def test_zero_outside_its_duration_and_never_beyond_the_amplitude(signal: str) -
 
 
 @settings(max_examples=200, deadline=None)
-@given(signal=st.sampled_from(SIGNALS), t=st.floats(-1.0, 25.0), amp=st.floats(0.01, 10.0),
-       f0=st.floats(0.01, 2.0), ratio=st.floats(1.0, 100.0))
+@given(
+    signal=st.sampled_from(SIGNALS),
+    t=st.floats(-1.0, 25.0),
+    amp=st.floats(0.01, 10.0),
+    f0=st.floats(0.01, 2.0),
+    ratio=st.floats(1.0, 100.0),
+)
 def test_float_and_array_paths_agree(signal: str, t: float, amp: float, f0: float, ratio: float) -> None:
     """One vehicle (floats, the controller) and a batch (arrays, the simulator) get the same signal."""
     e = Excitation(signal, amp, f0, f0 * ratio, 20.0)
@@ -110,16 +115,19 @@ def test_prbs_is_clocked_at_f_end_with_a_period_reaching_f_start() -> None:
     assert np.allclose(np.round(changes * 5.0), changes * 5.0, atol=1e-6)  # only on the 0.2 s bit clock
     bits = (x[::200] > 0).astype(int)
     assert tuple(bits[: 2**n - 1]) == mls(n)
-    assert tuple(bits[2**n - 1: 2 * (2**n - 1)]) == mls(n)[: len(bits) - (2**n - 1)]  # periodic
+    assert tuple(bits[2**n - 1 : 2 * (2**n - 1)]) == mls(n)[: len(bits) - (2**n - 1)]  # periodic
 
 
-@pytest.mark.parametrize(("kwargs", "message"), [
-    ({"signal": "sine"}, "signal must be one of chirp, multisine, prbs"),
-    ({"amplitude_deg": 0.0}, "amplitude_deg must be a finite number > 0"),
-    ({"duration_s": math.inf}, "duration_s must be a finite number > 0"),
-    ({"f_start_hz": -1.0}, "f_start_hz must be a finite number > 0"),
-    ({"f_start_hz": 6.0}, "f_start_hz = 6 is above f_end_hz = 5"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"signal": "sine"}, "signal must be one of chirp, multisine, prbs"),
+        ({"amplitude_deg": 0.0}, "amplitude_deg must be a finite number > 0"),
+        ({"duration_s": math.inf}, "duration_s must be a finite number > 0"),
+        ({"f_start_hz": -1.0}, "f_start_hz must be a finite number > 0"),
+        ({"f_start_hz": 6.0}, "f_start_hz = 6 is above f_end_hz = 5"),
+    ],
+)
 def test_an_impossible_excitation_is_refused_naming_the_field(kwargs: dict, message: str) -> None:
     spec = {"signal": "chirp", "amplitude_deg": 5.0, "f_start_hz": 0.05, "f_end_hz": 5.0, "duration_s": 20.0, **kwargs}
     with pytest.raises(ValueError, match=message):
@@ -134,13 +142,16 @@ def test_parse_spec_fills_the_defaults_and_reads_each_field() -> None:
     assert set(FIELDS) == {"amplitude_deg", "f_start_hz", "f_end_hz", "duration_s", "start_s"}
 
 
-@pytest.mark.parametrize(("text", "message"), [
-    ("sweep", "the signal must be one of chirp, multisine, prbs, none"),
-    ("chirp:amp=5", "'amp=5' is not FIELD=VALUE with FIELD one of amplitude_deg"),
-    ("chirp:amplitude_deg", "is not FIELD=VALUE"),
-    ("chirp:duration_s=long", "duration_s = 'long' is not a number"),
-    ("chirp:f_end_hz=nan", "f_end_hz must be finite"),
-])
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("sweep", "the signal must be one of chirp, multisine, prbs, none"),
+        ("chirp:amp=5", "'amp=5' is not FIELD=VALUE with FIELD one of amplitude_deg"),
+        ("chirp:amplitude_deg", "is not FIELD=VALUE"),
+        ("chirp:duration_s=long", "duration_s = 'long' is not a number"),
+        ("chirp:f_end_hz=nan", "f_end_hz must be finite"),
+    ],
+)
 def test_parse_spec_refuses_naming_what_is_wrong(text: str, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         parse_spec(text)

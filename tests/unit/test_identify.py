@@ -35,8 +35,9 @@ VALID = FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID
 def test_the_model_is_the_plant_on_the_grid_of_a_lockstep_log() -> None:
     """YawPlant (four channels, all rudders alike, a transport delay) against ``simulate`` on the record's grid:
     the command in effect at sample k is the one sent at k - 1, and the model's delay is the plant's."""
-    params = PlantParams(k_deg_s2_per_deg=-0.7, q_per_s=-0.3, p_per_s2=-0.25, lag_time_constant_s=0.6,
-                         transport_delay_samples=2)
+    params = PlantParams(
+        k_deg_s2_per_deg=-0.7, q_per_s=-0.3, p_per_s2=-0.25, lag_time_constant_s=0.6, transport_delay_samples=2
+    )
     plant = YawPlant(params, 0.001)
     rng = np.random.default_rng(1)
     sent = np.cumsum(rng.normal(0, 0.2, 3000))
@@ -56,8 +57,9 @@ def test_the_model_starts_from_its_initial_state() -> None:
     theta = np.array([-0.5, -0.4, -0.2, 1.3, 2.0, -0.5, 3.0])
     v = np.random.default_rng(2).normal(0, 1, 2000)
     y_hat, r_hat = idf.simulate(theta, 0.002, v)
-    _, _, c, ad, bd = channel_matrices(PlantParams(k_deg_s2_per_deg=-0.5, q_per_s=-0.4, p_per_s2=-0.2,
-                                                   lag_time_constant_s=1.3), 0.002)
+    _, _, c, ad, bd = channel_matrices(
+        PlantParams(k_deg_s2_per_deg=-0.5, q_per_s=-0.4, p_per_s2=-0.2, lag_time_constant_s=1.3), 0.002
+    )
     x = theta[4:].copy()
     for k in range(2000):
         if k:
@@ -65,12 +67,20 @@ def test_the_model_starts_from_its_initial_state() -> None:
         assert c @ x == pytest.approx([y_hat[k], r_hat[k]], abs=1e-9)
 
 
-def _open_loop(delay: int, dt: float = 0.005, seconds: float = 40.0, amplitude: float = 3.0,
-               seed: int = 4) -> tuple[idf.Record, dict[str, float]]:
+def _open_loop(
+    delay: int, dt: float = 0.005, seconds: float = 40.0, amplitude: float = 3.0, seed: int = 4
+) -> tuple[idf.Record, dict[str, float]]:
     """A PRBS on the four rudders of a noisy true plant (open loop), recorded on the lockstep grid. The servos
     follow the command (no slew limit: the model has none; in closed loop the controller's limits are the servo's)."""
-    params = replace(plant_params("realistic", seed=seed), k_deg_s2_per_deg=-0.9, q_per_s=-0.6, p_per_s2=-0.12,
-                     lag_time_constant_s=0.7, transport_delay_samples=delay, rudder_rate_limit_deg_s=math.inf)
+    params = replace(
+        plant_params("realistic", seed=seed),
+        k_deg_s2_per_deg=-0.9,
+        q_per_s=-0.6,
+        p_per_s2=-0.12,
+        lag_time_constant_s=0.7,
+        transport_delay_samples=delay,
+        rudder_rate_limit_deg_s=math.inf,
+    )
     n = round(seconds / dt)
     plant = YawPlant(params, dt)
     cmd = Excitation("prbs", amplitude, 0.05, 2.0, seconds).value(np.arange(n) * dt)
@@ -101,8 +111,9 @@ def test_a_closed_loop_chirp_on_a_far_from_nominal_plant_meets_the_acceptance() 
     """The controller configured for the nominal plant, the true one K x 1.3, Q x 0.7, P x 1.2, T_delta 1.6 s,
     delay 2: the fit of the chirp while tracking meets the acceptance tolerances."""
     traj, dt = excitation_run(k_scale=1.3, q_scale=0.7, p_scale=1.2, lag_s=1.6, delay=2)
-    rec = idf.record_from_trajectories(dt, traj.rudder_deg[:, 0], traj.yaw_meas_deg[:, 0],
-                                       traj.yaw_rate_meas_deg_s[:, 0])
+    rec = idf.record_from_trajectories(
+        dt, traj.rudder_deg[:, 0], traj.yaw_meas_deg[:, 0], traj.yaw_rate_meas_deg_s[:, 0]
+    )
     est = idf.fit(rec)
     truth = {"k": -0.501 * 1.3, "q": -0.46975 * 0.7, "p": -0.1905 * 1.2, "rudder_lag_s": 1.6}
     tolerance = {"k": 0.03, "q": 0.15, "p": 0.15, "rudder_lag_s": 0.05}
@@ -113,7 +124,8 @@ def test_a_closed_loop_chirp_on_a_far_from_nominal_plant_meets_the_acceptance() 
 
 
 def test_with_real_poles_three_models_respond_alike_and_the_lag_is_taken_as_the_fastest(
-        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """K x 0.91, Q x 1.41, P x 0.54 has real poles (0.41, 0.25 1/s) beside the lag's 0.51 1/s (T_delta 1.97 s):
     exchanging the lag with either gives the very same response, so the fit lists the three and takes the lag as
     the fastest pole, which is the true one here."""
@@ -124,13 +136,23 @@ def test_with_real_poles_three_models_respond_alike_and_the_lag_is_taken_as_the_
     responses = [idf.frequency_response(*m, 0, 0.001, f) for m in models]
     assert all(np.allclose(r, responses[0], rtol=1e-12) for r in responses)
     assert [1 / m[3] for m in models] == sorted((1 / m[3] for m in models), reverse=True)
-    assert idf.equivalent_models(np.array([-0.501, -0.46975, -0.1905, 1.0]))[0].tolist() == [-0.501, -0.46975,
-                                                                                              -0.1905, 1.0]
+    assert idf.equivalent_models(np.array([-0.501, -0.46975, -0.1905, 1.0]))[0].tolist() == [
+        -0.501,
+        -0.46975,
+        -0.1905,
+        1.0,
+    ]
     assert len(idf.equivalent_models(np.array([-0.501, -0.46975, -0.1905, 1.0]))) == 1  # complex poles: unique
     # a fit started in the basin of another of the three comes back to the fastest-lag one
-    params = replace(plant_params("realistic", seed=8), k_deg_s2_per_deg=truth[0], q_per_s=truth[1],
-                     p_per_s2=truth[2], lag_time_constant_s=truth[3], transport_delay_samples=0,
-                     rudder_rate_limit_deg_s=math.inf)
+    params = replace(
+        plant_params("realistic", seed=8),
+        k_deg_s2_per_deg=truth[0],
+        q_per_s=truth[1],
+        p_per_s2=truth[2],
+        lag_time_constant_s=truth[3],
+        transport_delay_samples=0,
+        rudder_rate_limit_deg_s=math.inf,
+    )
     dt, n = 0.005, 8000
     plant = YawPlant(params, dt)
     cmd = Excitation("prbs", 3.0, 0.05, 2.0, 40.0).value(np.arange(n) * dt)
@@ -158,6 +180,7 @@ def test_a_poor_excitation_is_reported_for_the_parameters_it_cannot_identify() -
 
 
 # --- the grid and window of a log ---------------------------------------------------------------------------------
+
 
 def _frame(msg: object, ts: float, enc: Encoder) -> can.Message:
     f = enc.encode_can(msg)  # type: ignore[arg-type]
@@ -203,30 +226,66 @@ def test_the_window_is_the_tracking_around_the_excitation() -> None:
         frames.append(_frame(RudderCmd((math.sin(k * 0.01),) * 4), t + 1e-4, enc))
         if k % 20 == 0:
             state = CtrlState.TRACKING if 5000 <= k < 55000 else CtrlState.ARMED
-            frames.append(_frame(CtrlStatus(state, CtrlFault(0), Law.SMC, 30000 <= k < 40000, 0, 0, 0, 0.0),
-                                 t + 2e-4, enc))
+            frames.append(
+                _frame(CtrlStatus(state, CtrlFault(0), Law.SMC, 30000 <= k < 40000, 0, 0, 0, 0.0), t + 2e-4, enc)
+            )
     rec = idf.read_log(frames)
     assert rec.window == (30001 - idf.MARGIN_S * 1000, 40001 + idf.MARGIN_S * 1000)
     assert "10 s of SYSID_ACTIVE" in rec.source
 
 
-@pytest.mark.parametrize(("make", "message"), [
-    (lambda e: [_frame(RudderCmd((1.0,) * 4), 1.0, e)], "has no YAW_FEEDBACK"),
-    (lambda e: [_frame(YawFeedback(0.0, 0.0, VALID), 1.0 + i * 1e-3, e) for i in range(20000)],
-     "has no RUDDER_CMD: the rudder commands sent are needed"),
-    (lambda e: [f for i in range(20000) for f in (_frame(YawFeedback(0.0, 0.0, VALID), i * 1e-3, e),
-                                                  _frame(RudderCmd((2.0,) * 4), i * 1e-3 + 1e-4, e))],
-     "has no excitation: its RUDDER_CMD never changes"),
-    (lambda e: [f for i in range(20000) for f in (
-        _frame(YawFeedback(0.0, 0.0, VALID), i * 1e-3, e), _frame(RudderCmd((math.sin(i),) * 4), i * 1e-3, e),
-        _frame(CtrlStatus(CtrlState.TRACKING, CtrlFault(0), Law.SMC, False, 0, 0, 0, 0.0), i * 1e-3, e))],
-     "has no excitation: no CTRL_STATUS reports SYSID_ACTIVE"),
-    (lambda e: [f for i in range(3000) for f in (_frame(YawFeedback(0.0, 0.0, VALID), i * 1e-3, e),
-                                                 _frame(RudderCmd((math.sin(i),) * 4), i * 1e-3 + 1e-4, e))],
-     r"is too short: the log \(no CTRL_STATUS: the whole of it\) spans 3 s of samples, at least 5 s"),
-    (lambda e: [_frame(PlantStatus(0.0, PlantFault(0), True, 0), 0.0, e), _frame(RudderCmd((1.0,) * 4), 0.1, e),
-                _frame(YawFeedback(0.0, 0.0, VALID), 0.2, e)], "is too short: fewer than two PLANT_STATUS"),
-])
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda e: [_frame(RudderCmd((1.0,) * 4), 1.0, e)], "has no YAW_FEEDBACK"),
+        (
+            lambda e: [_frame(YawFeedback(0.0, 0.0, VALID), 1.0 + i * 1e-3, e) for i in range(20000)],
+            "has no RUDDER_CMD: the rudder commands sent are needed",
+        ),
+        (
+            lambda e: [
+                f
+                for i in range(20000)
+                for f in (
+                    _frame(YawFeedback(0.0, 0.0, VALID), i * 1e-3, e),
+                    _frame(RudderCmd((2.0,) * 4), i * 1e-3 + 1e-4, e),
+                )
+            ],
+            "has no excitation: its RUDDER_CMD never changes",
+        ),
+        (
+            lambda e: [
+                f
+                for i in range(20000)
+                for f in (
+                    _frame(YawFeedback(0.0, 0.0, VALID), i * 1e-3, e),
+                    _frame(RudderCmd((math.sin(i),) * 4), i * 1e-3, e),
+                    _frame(CtrlStatus(CtrlState.TRACKING, CtrlFault(0), Law.SMC, False, 0, 0, 0, 0.0), i * 1e-3, e),
+                )
+            ],
+            "has no excitation: no CTRL_STATUS reports SYSID_ACTIVE",
+        ),
+        (
+            lambda e: [
+                f
+                for i in range(3000)
+                for f in (
+                    _frame(YawFeedback(0.0, 0.0, VALID), i * 1e-3, e),
+                    _frame(RudderCmd((math.sin(i),) * 4), i * 1e-3 + 1e-4, e),
+                )
+            ],
+            r"is too short: the log \(no CTRL_STATUS: the whole of it\) spans 3 s of samples, at least 5 s",
+        ),
+        (
+            lambda e: [
+                _frame(PlantStatus(0.0, PlantFault(0), True, 0), 0.0, e),
+                _frame(RudderCmd((1.0,) * 4), 0.1, e),
+                _frame(YawFeedback(0.0, 0.0, VALID), 0.2, e),
+            ],
+            "is too short: fewer than two PLANT_STATUS",
+        ),
+    ],
+)
 def test_a_log_it_cannot_identify_is_refused_naming_what_is_missing(make, message: str) -> None:
     with pytest.raises(idf.IdentifyError, match=r"^run\.log " + message):
         idf.read_log(make(Encoder()), name="run.log")
@@ -234,19 +293,47 @@ def test_a_log_it_cannot_identify_is_refused_naming_what_is_missing(make, messag
 
 # --- the configuration from an estimate ----------------------------------------------------------------------------
 
+
 def _estimate(**changes: object) -> idf.Estimate:
-    base = idf.Estimate(-0.5012345678, -0.47, -0.19, 1.0004, {n: 0.001 for n in idf.PARAMETERS}, 1, {1: 0.0, 0: 50.0},
-                        0.0100432, 0.0501, {"samples": 100, "vaf_yaw_rate_pct": 99.9, "nrmse_yaw_rate": 0.01,
-                                            "vaf_yaw_pct": 99.99, "vaf_yaw_rate_fit_pct": 99.9},
-                        (0.0, 0.0, 0.0), 0.001, (0.0, 22.0), 22000, True, "test")
+    base = idf.Estimate(
+        -0.5012345678,
+        -0.47,
+        -0.19,
+        1.0004,
+        {n: 0.001 for n in idf.PARAMETERS},
+        1,
+        {1: 0.0, 0: 50.0},
+        0.0100432,
+        0.0501,
+        {
+            "samples": 100,
+            "vaf_yaw_rate_pct": 99.9,
+            "nrmse_yaw_rate": 0.01,
+            "vaf_yaw_pct": 99.99,
+            "vaf_yaw_rate_fit_pct": 99.9,
+        },
+        (0.0, 0.0, 0.0),
+        0.001,
+        (0.0, 22.0),
+        22000,
+        True,
+        "test",
+    )
     return replace(base, **changes)
 
 
 def test_the_configuration_carries_the_estimate_and_the_controller_reads_it_back(tmp_path) -> None:
     est = _estimate()
     s = idf.configured(est)
-    assert (s.k_deg_s2_per_deg, s.q_per_s, s.p_per_s2, s.rudder_lag_s, s.feedback_delay_samples, s.yaw_noise_deg,
-            s.yaw_rate_noise_deg_s) == (-0.501235, -0.47, -0.19, 1.0004, 1, 0.0100432, 0.0501)
+    assert (
+        s.k_deg_s2_per_deg,
+        s.q_per_s,
+        s.p_per_s2,
+        s.rudder_lag_s,
+        s.feedback_delay_samples,
+        s.yaw_noise_deg,
+        s.yaw_rate_noise_deg_s,
+    ) == (-0.501235, -0.47, -0.19, 1.0004, 1, 0.0100432, 0.0501)
     path = tmp_path / "id.toml"
     path.write_text(idf.config_text(est, "run.log"))
     assert config.build(path) == s
@@ -301,8 +388,9 @@ def test_a_real_time_plant_node_log_takes_each_sample_from_its_plant_status() ->
     for k in sent:
         t = 500.0 + k * 0.001 + rng.uniform(0, 4.5e-4)
         if k % 20 == 0:
-            frames.append(_frame(PlantStatus(round((k0 + k) * 0.001, 3), PlantFault(0), False, (k0 + k) % 65536),
-                                 t, enc))
+            frames.append(
+                _frame(PlantStatus(round((k0 + k) * 0.001, 3), PlantFault(0), False, (k0 + k) % 65536), t, enc)
+            )
         frames.append(_frame(YawFeedback(0.001 * k, 0.0, VALID), t + 1e-5, enc))
         frames.append(_frame(RudderCmd((0.001 * (k % 1000),) * 4), t + 2e-4, enc))
     rec = idf.read_log(frames)

@@ -17,8 +17,9 @@ TRUE = {"k": -0.501 * 0.8, "q": -0.46975 * 1.25, "p": -0.1905 * 0.9, "rudder_lag
 
 
 def duav(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "duav", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "duav", *args], capture_output=True, text=True, cwd=ROOT, timeout=timeout
+    )
 
 
 @pytest.fixture(scope="module")
@@ -59,20 +60,25 @@ def test_the_text_report_the_figures_and_a_configuration_the_controller_accepts(
         assert (plots / name).stat().st_size > 10000
     check = duav("controller", "--check-config", str(config))
     assert check.returncode == 0, check.stderr
-    effective = dict(line.split(" = ", 1) for line in check.stdout.splitlines()[1:] if " = " in line
-                     and line.startswith("["))
+    effective = dict(
+        line.split(" = ", 1) for line in check.stdout.splitlines()[1:] if " = " in line and line.startswith("[")
+    )
     assert effective["[smooth] feedback_delay_samples"] == "2"
     assert float(effective["[model] k_deg_s2_per_deg"].split()[0]) == pytest.approx(TRUE["k"], rel=0.01)
     assert float(effective["[smooth] rudder_lag_s"].split()[0]) == pytest.approx(TRUE["rudder_lag_s"], rel=0.01)
 
 
-@pytest.mark.parametrize(("log", "message"), [
-    ("no_sysid", "has no excitation: no CTRL_STATUS reports SYSID_ACTIVE"),
-    ("no_cmd", "has no RUDDER_CMD: the rudder commands sent are needed"),
-    ("short", "is too short: the excitation (0.5 s of SYSID_ACTIVE) and the tracking around it spans"),
-])
-def test_a_log_it_cannot_use_is_one_line_naming_what_is_missing_exit_2(logs: dict[str, Path], log: str,
-                                                                       message: str) -> None:
+@pytest.mark.parametrize(
+    ("log", "message"),
+    [
+        ("no_sysid", "has no excitation: no CTRL_STATUS reports SYSID_ACTIVE"),
+        ("no_cmd", "has no RUDDER_CMD: the rudder commands sent are needed"),
+        ("short", "is too short: the excitation (0.5 s of SYSID_ACTIVE) and the tracking around it spans"),
+    ],
+)
+def test_a_log_it_cannot_use_is_one_line_naming_what_is_missing_exit_2(
+    logs: dict[str, Path], log: str, message: str
+) -> None:
     out = duav("identify", str(logs[log]))
     assert out.returncode == 2 and out.stdout == ""
     lines = out.stderr.strip().splitlines()
@@ -89,12 +95,17 @@ def test_a_log_with_no_readable_frame_is_named_as_such_exit_2(tmp_path: Path) ->
     assert len(out.stderr.strip().splitlines()) == 1, out.stderr
 
 
-@pytest.mark.parametrize(("args", "message"), [
-    ((), "give a LOG to identify (or --monte-carlo N)"),
-    (("missing.log",), "log file missing.log does not exist"),
-    (("x.log", "--monte-carlo", "3"), "--monte-carlo runs on the simulator: give no LOG, --write-config or --plot "
-                                      "with it"),
-])
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ((), "give a LOG to identify (or --monte-carlo N)"),
+        (("missing.log",), "log file missing.log does not exist"),
+        (
+            ("x.log", "--monte-carlo", "3"),
+            "--monte-carlo runs on the simulator: give no LOG, --write-config or --plot with it",
+        ),
+    ],
+)
 def test_usage_errors_are_one_line_exit_2(args: tuple[str, ...], message: str) -> None:
     out = duav("identify", *args)
     assert out.returncode == 2 and out.stderr.strip() == f"duav identify: error: {message}"

@@ -18,12 +18,20 @@ def test_a_venv_of_the_system_python_is_fine() -> None:
     assert installcheck.problem(**SYSTEM) is None
 
 
-@pytest.mark.parametrize(("where", "paths"), [
-    ("/root", {"executable": "/root/.pyenv/versions/3.11.7/bin/python3.11",
-               "base_prefix": "/root/.pyenv/versions/3.11.7"}),
-    ("/home", {"base_prefix": "/home/pilot/miniconda3"}),
-    ("/run/user", {"prefix": "/run/user/1000/venv"}),
-])
+@pytest.mark.parametrize(
+    ("where", "paths"),
+    [
+        (
+            "/root",
+            {
+                "executable": "/root/.pyenv/versions/3.11.7/bin/python3.11",
+                "base_prefix": "/root/.pyenv/versions/3.11.7",
+            },
+        ),
+        ("/home", {"base_prefix": "/home/pilot/miniconda3"}),
+        ("/run/user", {"prefix": "/run/user/1000/venv"}),
+    ],
+)
 def test_an_interpreter_under_a_home_directory_is_named(where: str, paths: dict[str, str]) -> None:
     message = installcheck.problem(**{**SYSTEM, **paths})
     assert message is not None and "\n" not in message
@@ -42,8 +50,9 @@ def test_symlinks_are_resolved(tmp_path: Path) -> None:
     assert message is not None and "/root/.pyenv/versions/3.11.7/bin/python3.11 lives under /root" in message
 
 
-def _check_install(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], paths: dict[str, str],
-                   *extra: str) -> tuple[int, str, str]:
+def _check_install(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], paths: dict[str, str], *extra: str
+) -> tuple[int, str, str]:
     monkeypatch.setattr(sys, "executable", paths["executable"])
     monkeypatch.setattr(sys, "prefix", paths["prefix"])
     monkeypatch.setattr(sys, "base_prefix", paths["base_prefix"])
@@ -52,23 +61,26 @@ def _check_install(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixtur
     return code, out, err
 
 
-def test_check_install_fails_in_one_line_under_root(monkeypatch: pytest.MonkeyPatch,
-                                                    capsys: pytest.CaptureFixture[str]) -> None:
+def test_check_install_fails_in_one_line_under_root(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     paths = {**SYSTEM, "executable": "/root/.pyenv/versions/3.11.7/bin/python3.11"}
     code, out, err = _check_install(monkeypatch, capsys, paths)
     assert (code, out) == (1, "")
     assert err.startswith("duav controller: error: the interpreter /root/") and err.count("\n") == 1
 
 
-def test_check_install_passes_for_the_system_python(monkeypatch: pytest.MonkeyPatch,
-                                                    capsys: pytest.CaptureFixture[str]) -> None:
+def test_check_install_passes_for_the_system_python(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     code, out, err = _check_install(monkeypatch, capsys, SYSTEM)
     assert (code, err) == (0, "")
     assert out.startswith("install: /usr/bin/python3.11") and out.count("\n") == 1
 
 
-def test_check_install_with_check_config_checks_both(monkeypatch: pytest.MonkeyPatch,
-                                                     capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+def test_check_install_with_check_config_checks_both(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
     good = Path(__file__).resolve().parents[2] / "deploy" / "controller.toml"
     code, out, _ = _check_install(monkeypatch, capsys, SYSTEM, "--check-config", str(good))
     assert code == 0 and out.startswith("install: ") and "[controller] rate_hz = 1000.0 Hz" in out
@@ -77,6 +89,7 @@ def test_check_install_with_check_config_checks_both(monkeypatch: pytest.MonkeyP
     code, out, err = _check_install(monkeypatch, capsys, SYSTEM, "--check-config", str(bad))
     assert code == 2 and out.startswith("install: ") and "[controller] rate_hz = -5: allowed range" in err
     # a bad interpreter is reported first, and the config is not even read
-    code, out, err = _check_install(monkeypatch, capsys, {**SYSTEM, "base_prefix": "/home/u/py"}, "--check-config",
-                                    str(bad))
+    code, out, err = _check_install(
+        monkeypatch, capsys, {**SYSTEM, "base_prefix": "/home/u/py"}, "--check-config", str(bad)
+    )
     assert (code, out) == (1, "") and "lives under /home" in err

@@ -25,10 +25,16 @@ from firmware_py.control.limits import RudderLimits, limit_rudder
 DT = 0.001
 # A deliberately non-uniform model and gains (one value per rudder), so every channel has its own numbers.
 A = np.array
-MODEL = NominalModel(k=A([-0.5, -0.4, -0.6, -0.3]), q=A([-0.4, -0.5, -0.45, -0.47]), p=A([-0.2, -0.1, -0.19, -0.3]),
-                     c=A([0.1, 0.2, 0.3, 0.4]), c_psi=A([1.0, 2.0, 0.5, 1.5]))
-TDE_GAINS = TdeIsmcGains(k_sigma=A([40.0, 46.0, 50.0, 30.0]), k_i=A([0.01, 0.0081, 0.02, 0.5]),
-                         k_n=A([0.0152, 0.1, 0.2, 0.3]))
+MODEL = NominalModel(
+    k=A([-0.5, -0.4, -0.6, -0.3]),
+    q=A([-0.4, -0.5, -0.45, -0.47]),
+    p=A([-0.2, -0.1, -0.19, -0.3]),
+    c=A([0.1, 0.2, 0.3, 0.4]),
+    c_psi=A([1.0, 2.0, 0.5, 1.5]),
+)
+TDE_GAINS = TdeIsmcGains(
+    k_sigma=A([40.0, 46.0, 50.0, 30.0]), k_i=A([0.01, 0.0081, 0.02, 0.5]), k_n=A([0.0152, 0.1, 0.2, 0.3])
+)
 SMC_GAINS = SmcGains(k_s=A([3.0, 2.0, 1.0, 3.01]), k_dot=A([63.0, 60.0, 50.0, 40.0]))
 REF = (3.0, 2.0, 4.0)  # psi_d [deg], psi_d' [deg/s], psi_d'' [deg/s²]
 
@@ -42,8 +48,18 @@ def at(x: object, i: int) -> float:
     return float(x[i]) if isinstance(x, np.ndarray) else float(x)  # type: ignore[index,arg-type]
 
 
-def tde_by_hand(i: int, e: float, de: float, integral: float, acc_ref: float, acc: float, tau_prev: float,
-                model: NominalModel = MODEL, g: TdeIsmcGains = TDE_GAINS, lam_hat: float | None = None) -> float:
+def tde_by_hand(
+    i: int,
+    e: float,
+    de: float,
+    integral: float,
+    acc_ref: float,
+    acc: float,
+    tau_prev: float,
+    model: NominalModel = MODEL,
+    g: TdeIsmcGains = TDE_GAINS,
+    lam_hat: float | None = None,
+) -> float:
     """Eq. (6) for channel i with psi* = c psi: -K^-1 psi*''(t-L) + tau(t-L) + K^-1 C^-1 [...]."""
     c, k, cpsi = at(model.c, i), at(model.k, i), at(model.c_psi, i)
     cc = cpsi * c  # C_psi c
@@ -55,8 +71,16 @@ def tde_by_hand(i: int, e: float, de: float, integral: float, acc_ref: float, ac
     return tde + ismc
 
 
-def smc_by_hand(i: int, yaw: float, rate: float, e: float, de: float, acc_ref: float,
-                model: NominalModel = MODEL, g: SmcGains = SMC_GAINS) -> float:
+def smc_by_hand(
+    i: int,
+    yaw: float,
+    rate: float,
+    e: float,
+    de: float,
+    acc_ref: float,
+    model: NominalModel = MODEL,
+    g: SmcGains = SMC_GAINS,
+) -> float:
     """Eq. (10) for channel i with Lambda = Q psi*' + P psi*, psi* = c psi."""
     c, k, cpsi = at(model.c, i), at(model.k, i), at(model.c_psi, i)
     cc = cpsi * c

@@ -103,8 +103,15 @@ def test_properties(raw: list[float], prev: list[float], defl: float, rate: floa
     np.testing.assert_array_equal(sat, changed | ~np.isfinite(raw_a))
 
 
-@pytest.mark.parametrize(("field", "value"), [("rudder_limit_deg", 0.0), ("rudder_rate_limit_deg_s", -1.0),
-                                              ("rudder_resolution_deg", -0.01), ("rudder_resolution_deg", math.inf)])
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("rudder_limit_deg", 0.0),
+        ("rudder_rate_limit_deg_s", -1.0),
+        ("rudder_resolution_deg", -0.01),
+        ("rudder_resolution_deg", math.inf),
+    ],
+)
 def test_invalid_limits(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=field):
         RudderLimits(**{field: value})

@@ -9,12 +9,19 @@ import pytest
 
 from firmware_py.control.limits import RudderLimits, grid_edge, limit_rudder
 
-DT = 2 ** -10
+DT = 2**-10
 
 
-@pytest.mark.parametrize(("field", "value"), [("rudder_limit_deg", -1.0), ("rudder_rate_limit_deg_s", 0.0),
-                                              ("rudder_limit_deg", math.nan), ("rudder_rate_limit_deg_s", math.nan),
-                                              ("rudder_resolution_deg", math.nan)])
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("rudder_limit_deg", -1.0),
+        ("rudder_rate_limit_deg_s", 0.0),
+        ("rudder_limit_deg", math.nan),
+        ("rudder_rate_limit_deg_s", math.nan),
+        ("rudder_resolution_deg", math.nan),
+    ],
+)
 def test_limits_refuse_zero_negative_and_nan(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=f"{field} must be "):
         RudderLimits(**{field: value})

@@ -31,9 +31,7 @@ def _frames() -> list[can.Message]:
     enc = Encoder()
 
     def fb(i: int) -> can.Message:
-        return enc.encode_can(
-            YawFeedback(0.5 * i, -1.25, FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID)
-        )
+        return enc.encode_can(YawFeedback(0.5 * i, -1.25, FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID))
 
     f0, f1, _dropped, f3, f4 = fb(0), fb(1), fb(2), fb(3), fb(4)
     corrupted = can.Message(
@@ -139,8 +137,10 @@ def test_one_bad_line_is_skipped_counted_and_named(tmp_path: Path, capsys: pytes
     """Issue 10 item 5: a bad line does not make the whole log unreadable, for decode and for metrics."""
     good = _write(tmp_path / "c.log").read_text().splitlines()
     bad = tmp_path / "bad.log"
-    bad.write_bytes(("\n".join([good[0], "(0.1) vcan0 100#ZZ", good[1], "not a frame at all", *good[2:]]) + "\n")
-                    .encode() + b"\xff\xfe binary\n")
+    bad.write_bytes(
+        ("\n".join([good[0], "(0.1) vcan0 100#ZZ", good[1], "not a frame at all", *good[2:]]) + "\n").encode()
+        + b"\xff\xfe binary\n"
+    )
     rows, log = decode_log(bad)
     assert len(rows) == len(good)  # every good line decoded, in order
     assert [n for n, _ in log.skipped] == [2, 4, len(good) + 3]
@@ -164,8 +164,9 @@ def test_garbage_blf_is_a_one_line_error(tmp_path: Path, capsys: pytest.CaptureF
 
 
 @pytest.mark.parametrize("content", [b"garbage line\n(12.0) vcan0 100#ZZZ\n", b"", b"\xff\xfe\n\n"])
-def test_a_log_with_no_readable_frame_is_an_error_naming_the_file(tmp_path: Path, content: bytes,
-                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_log_with_no_readable_frame_is_an_error_naming_the_file(
+    tmp_path: Path, content: bytes, capsys: pytest.CaptureFixture[str]
+) -> None:
     """Issue 18: an empty report is not a score. Two malformed lines (or nothing at all) gave "samples 0", exit 0."""
     log = tmp_path / "nothing.log"
     log.write_bytes(content)
@@ -174,4 +175,3 @@ def test_a_log_with_no_readable_frame_is_an_error_naming_the_file(tmp_path: Path
         out, err = capsys.readouterr()
         assert out == "" and len(err.strip().splitlines()) == 1 and str(log) in err
         assert ("line 1:" in err) if content.strip() else ("empty" in err)
-

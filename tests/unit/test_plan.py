@@ -55,9 +55,17 @@ def test_the_planned_command_drives_the_plant_along_the_planned_states(plans, re
     _, _, plan = plans[ref]
     n = len(plan.entry_command) + 2 * len(plan.orbit.command)
     samples = np.array([plan.sample(k) for k in range(n)])
-    vehicle = YawPlant(plant_params("realistic", yaw_noise_std_deg=0.0, yaw_rate_noise_std_deg_s=0.0,
-                                    transport_delay_samples=0, yaw_resolution_deg=0.0, yaw_rate_resolution_deg_s=0.0),
-                       DT)
+    vehicle = YawPlant(
+        plant_params(
+            "realistic",
+            yaw_noise_std_deg=0.0,
+            yaw_rate_noise_std_deg_s=0.0,
+            transport_delay_samples=0,
+            yaw_resolution_deg=0.0,
+            yaw_rate_resolution_deg_s=0.0,
+        ),
+        DT,
+    )
     yaw = np.empty(n)
     for k in range(n):
         yaw[k] = float(vehicle.yaw_deg)
@@ -95,7 +103,7 @@ def test_the_orbit_of_a_feasible_sine_tracks_it_and_an_infeasible_one_does_what_
     for ref, most in (("c", 0.05), ("d", None)):
         _, orbit, _ = plans[ref]
         error = period_samples(ref) - orbit.state[:, 0]
-        rmse = float(np.sqrt(np.mean(error ** 2)))
+        rmse = float(np.sqrt(np.mean(error**2)))
         if most is not None:
             assert rmse < most, rmse
         else:
@@ -119,10 +127,15 @@ def test_an_entry_from_a_moving_vehicle_at_a_later_sample(plans) -> None:
 def test_the_blocks_tile_the_period_at_any_rate() -> None:
     """At 1024 Hz a 10 s period is 10240 samples, no whole number of 0.1 s blocks: the planner takes the divisor
     nearest to it (80 samples); at 50 Hz (the emulated guest's rate) 5 samples."""
-    assert Planner(PlanModel(K, Q, P, T, 1 / 1024), np.zeros(10240), rudder_limit_deg=35.0,
-                   rudder_rate_limit_deg_s=400.0).m == 80
-    assert Planner(PlanModel(K, Q, P, T, 0.02), np.zeros(500), rudder_limit_deg=35.0,
-                   rudder_rate_limit_deg_s=400.0).m == 5
+    assert (
+        Planner(
+            PlanModel(K, Q, P, T, 1 / 1024), np.zeros(10240), rudder_limit_deg=35.0, rudder_rate_limit_deg_s=400.0
+        ).m
+        == 80
+    )
+    assert (
+        Planner(PlanModel(K, Q, P, T, 0.02), np.zeros(500), rudder_limit_deg=35.0, rudder_rate_limit_deg_s=400.0).m == 5
+    )
     with pytest.raises(ValueError, match="one period"):
         Planner(MODEL, np.zeros((3, 3)), rudder_limit_deg=35.0, rudder_rate_limit_deg_s=400.0)
     with pytest.raises(ValueError, match="margin"):

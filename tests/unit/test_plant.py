@@ -148,18 +148,21 @@ def test_quantisation_puts_the_measurement_on_the_grid() -> None:
     assert float(plant.yaw_deg) != float(m[0])  # the true yaw is not on the grid
 
 
-@pytest.mark.parametrize(("field", "value"), [
-    ("lag_placement", "rudder"),
-    ("lag_time_constant_s", 0.0),
-    ("rudder_limit_deg", 0.0),
-    ("rudder_rate_limit_deg_s", -1.0),
-    ("yaw_noise_std_deg", -0.1),
-    ("yaw_rate_noise_std_deg_s", -0.1),
-    ("yaw_resolution_deg", -1.0),
-    ("yaw_rate_resolution_deg_s", -1.0),
-    ("transport_delay_samples", -1),
-    ("servo_watchdog_s", 0.0),
-])
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("lag_placement", "rudder"),
+        ("lag_time_constant_s", 0.0),
+        ("rudder_limit_deg", 0.0),
+        ("rudder_rate_limit_deg_s", -1.0),
+        ("yaw_noise_std_deg", -0.1),
+        ("yaw_rate_noise_std_deg_s", -0.1),
+        ("yaw_resolution_deg", -1.0),
+        ("yaw_rate_resolution_deg_s", -1.0),
+        ("transport_delay_samples", -1),
+        ("servo_watchdog_s", 0.0),
+    ],
+)
 def test_invalid_params_name_the_field(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):
         PlantParams(**{field: value})
@@ -194,11 +197,14 @@ def test_realistic_feedback_resolution_is_the_dbcs() -> None:
     from firmware_py.wire import dbc
 
     r = PLANTS["realistic"]
-    assert (r.yaw_resolution_deg, r.yaw_rate_resolution_deg_s) == (dbc.scale("YAW_FEEDBACK", "YAW"),
-                                                                   dbc.scale("YAW_FEEDBACK", "YAW_RATE"))
+    assert (r.yaw_resolution_deg, r.yaw_rate_resolution_deg_s) == (
+        dbc.scale("YAW_FEEDBACK", "YAW"),
+        dbc.scale("YAW_FEEDBACK", "YAW_RATE"),
+    )
 
 
 # --- one vehicle on floats (``FloatVehicle``): the same plant as one row of ``YawPlant``'s arrays -------------------
+
 
 def _alike(plant: YawPlant, u: float) -> tuple[float, float]:
     yaw, rate = plant.step(np.full(4, u))
@@ -229,8 +235,9 @@ def test_a_vehicle_on_floats_gets_the_noise_its_row_of_the_batch_gets() -> None:
     batch = YawPlant(params, batch_shape=(3,))
     yaw_noise, rate_noise = imu_noise(params, 101, 3)
     vehicles = [FloatVehicle(params, noise=(yaw_noise[b], rate_noise[b])) for b in range(3)]  # type: ignore[index]
-    assert [v.measurement for v in vehicles] == [(float(batch.measurement[0][b]), float(batch.measurement[1][b]))
-                                                 for b in range(3)]
+    assert [v.measurement for v in vehicles] == [
+        (float(batch.measurement[0][b]), float(batch.measurement[1][b])) for b in range(3)
+    ]
     for _ in range(100):
         yaw, rate = batch.step_alike(np.zeros(3))
         assert [v.step_alike(0.0) for v in vehicles] == [(float(yaw[b]), float(rate[b])) for b in range(3)]

@@ -34,7 +34,7 @@ from hil.faults import Faults, parse
 from hil.plant import YawPlant, plant_params
 from hil.plant_core import PLANT_STEP_MODULO, PlantCore, _saturate
 
-DT = 2 ** -10
+DT = 2**-10
 VALID = FeedbackStatus.YAW_VALID | FeedbackStatus.YAW_RATE_VALID
 YAW_HI = dbc.signal_range("YAW_FEEDBACK", "YAW")[1]
 RATE_LO = dbc.signal_range("YAW_FEEDBACK", "YAW_RATE")[0]
@@ -54,6 +54,7 @@ def status(state: CtrlState) -> Accepted:
 
 
 # --- the servo watchdog -------------------------------------------------------------------------------------------
+
 
 def test_servos_hold_a_command_for_exactly_the_watchdog_time_then_go_neutral() -> None:
     core = make(params=plant_params("paper", servo_watchdog_s=64 * DT))
@@ -109,14 +110,21 @@ def test_only_a_valid_rudder_command_moves_the_servos() -> None:
 def test_the_controller_state_is_followed_from_ctrl_status() -> None:
     core = make()
     assert core.controller_state is None and not core.armed()
-    for state, armed in ((CtrlState.DISARMED, False), (CtrlState.ARMED, True), (CtrlState.ARMED, True),
-                         (CtrlState.TRACKING, True), (CtrlState.FAILSAFE, False), (CtrlState.TRACKING, True)):
+    for state, armed in (
+        (CtrlState.DISARMED, False),
+        (CtrlState.ARMED, True),
+        (CtrlState.ARMED, True),
+        (CtrlState.TRACKING, True),
+        (CtrlState.FAILSAFE, False),
+        (CtrlState.TRACKING, True),
+    ):
         assert core.on_frame(status(state), 0.0) is False
         assert core.controller_state is state and core.armed() is armed
     assert core.summary.controller_states == ["DISARMED", "ARMED", "TRACKING", "FAILSAFE", "TRACKING"]
 
 
 # --- the IMU and its faults ----------------------------------------------------------------------------------------
+
 
 def test_feedback_is_the_measurement_valid_without_faults() -> None:
     core = make()
@@ -128,17 +136,20 @@ def test_feedback_is_the_measurement_valid_without_faults() -> None:
     assert core.feedback(50 * DT) == YawFeedback(yaw, rate, VALID)
 
 
-@pytest.mark.parametrize(("yaw", "rate", "expected"), [
-    (YAW_HI, 0.0, (YAW_HI, 0.0, VALID)),  # on the range's edge: valid
-    (YAW_HI + 1.0, 2.0, (YAW_HI, 2.0, FeedbackStatus(0))),  # out of the sensor's range: saturated, invalid
-    (1.0, RATE_LO - 1.0, (1.0, RATE_LO, FeedbackStatus(0))),
-    (math.inf, 1.0, (YAW_HI, 1.0, FeedbackStatus(0))),
-    (math.nan, 1.0, (0.0, 0.0, FeedbackStatus(0))),  # not a number: zeros, invalid
-    (1.0, math.nan, (0.0, 0.0, FeedbackStatus(0))),
-])
+@pytest.mark.parametrize(
+    ("yaw", "rate", "expected"),
+    [
+        (YAW_HI, 0.0, (YAW_HI, 0.0, VALID)),  # on the range's edge: valid
+        (YAW_HI + 1.0, 2.0, (YAW_HI, 2.0, FeedbackStatus(0))),  # out of the sensor's range: saturated, invalid
+        (1.0, RATE_LO - 1.0, (1.0, RATE_LO, FeedbackStatus(0))),
+        (math.inf, 1.0, (YAW_HI, 1.0, FeedbackStatus(0))),
+        (math.nan, 1.0, (0.0, 0.0, FeedbackStatus(0))),  # not a number: zeros, invalid
+        (1.0, math.nan, (0.0, 0.0, FeedbackStatus(0))),
+    ],
+)
 def test_a_measurement_out_of_the_signal_range_is_reported_invalid(
-        yaw: float, rate: float,
-        expected: tuple[float, float, FeedbackStatus]) -> None:
+    yaw: float, rate: float, expected: tuple[float, float, FeedbackStatus]
+) -> None:
     core = make()
     core.plant.measurement = (np.float64(yaw), np.float64(rate))
     assert core.feedback(0.0) == YawFeedback(*expected)
@@ -233,10 +244,13 @@ def test_model_scale_faults_change_the_true_vehicle(flag: str) -> None:
 
 # --- the flight computer's frames ------------------------------------------------------------------------------
 
+
 def test_cyclic_frames_at_their_dbc_cycle_times() -> None:
     core = make(dt_s=0.001)
-    assert (core.ctrl_cmd_every, core.status_every) == (round(dbc.cycle_time_s("CTRL_CMD") / 0.001),
-                                                          round(dbc.cycle_time_s("PLANT_STATUS") / 0.001))
+    assert (core.ctrl_cmd_every, core.status_every) == (
+        round(dbc.cycle_time_s("CTRL_CMD") / 0.001),
+        round(dbc.cycle_time_s("PLANT_STATUS") / 0.001),
+    )
     cmd_at, status_at = [], []
     for k in range(401):
         for m in core.periodic(k):
@@ -297,8 +311,11 @@ def test_setpoints_saturate_at_their_dbc_range() -> None:
     core = make()
     core.spec = ReferenceSpec("huge", "sine", 1e4, 1.0, 0.0, 10.0, "beyond every setpoint signal")
     sp = core.setpoint(0.3)
-    for value, signal in zip((sp.yaw_ref_deg, sp.yaw_rate_ref_deg_s, sp.yaw_acc_ref_deg_s2),
-                             ("YAW_REF", "YAW_RATE_REF", "YAW_ACC_REF"), strict=True):
+    for value, signal in zip(
+        (sp.yaw_ref_deg, sp.yaw_rate_ref_deg_s, sp.yaw_acc_ref_deg_s2),
+        ("YAW_REF", "YAW_RATE_REF", "YAW_ACC_REF"),
+        strict=True,
+    ):
         assert value in dbc.signal_range("YAW_SETPOINT", signal), (signal, value)
     assert sp.yaw_ref_deg > 0 and sp.yaw_rate_ref_deg_s < 0 and sp.yaw_acc_ref_deg_s2 < 0  # sin > 0, cos < 0 at 0.3 s
     lo, hi = dbc.signal_range("YAW_FEEDBACK", "YAW")
@@ -309,8 +326,13 @@ def test_setpoints_saturate_at_their_dbc_range() -> None:
 def test_defaults_one_khz_free_running_no_fault_a_setpoint_every_sample() -> None:
     params = plant_params("paper")
     core = PlantCore(params, "c", Law.TDE_ISMC)
-    assert (core.dt_s, core.lockstep, core.faults, core.setpoint_every, core.params) == (0.001, False, Faults(), 1,
-                                                                                         params)
+    assert (core.dt_s, core.lockstep, core.faults, core.setpoint_every, core.params) == (
+        0.001,
+        False,
+        Faults(),
+        1,
+        params,
+    )
     assert core.n_steps == round(get_reference("c").horizon_s / 0.001) and core.law is Law.TDE_ISMC
     assert core.spec is get_reference("c") and core.plant.dt_s == 0.001
 

@@ -36,15 +36,18 @@ def test_sysid_request_reads_the_spec_and_its_start() -> None:
     assert sysid_request("chirp:amplitude_deg=4,start_s=2.5") == (Excitation("chirp", 4.0, 0.05, 5.0, 20.0), 2.5)
 
 
-@pytest.mark.parametrize(("text", "message"), [
-    ("none", "the flight computer requests an excitation: choose chirp, multisine or prbs"),
-    ("chirp:amplitude_deg=11", r"amplitude_deg = 11 is outside \[0.01, 10.23\] \(the range of SYSID_AMPLITUDE\)"),
-    ("chirp:f_start_hz=0.001", r"f_start_hz = 0.001 is outside \[0.01, 40.95\] \(the range of SYSID_F_START\)"),
-    ("chirp:f_end_hz=50", r"f_end_hz = 50 is outside \[0.01, 40.95\] \(the range of SYSID_F_END\)"),
-    ("prbs:duration_s=500", r"duration_s = 500 is outside \[0.1, 409.5\] \(the range of SYSID_DURATION\)"),
-    ("chirp:start_s=-1", r"start_s = -1 is outside \[0, 1e\+07\] s"),
-    ("chirp:f_start_hz=6", r"sysid 'chirp:f_start_hz=6': excitation f_start_hz = 6 is above f_end_hz = 5"),
-])
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("none", "the flight computer requests an excitation: choose chirp, multisine or prbs"),
+        ("chirp:amplitude_deg=11", r"amplitude_deg = 11 is outside \[0.01, 10.23\] \(the range of SYSID_AMPLITUDE\)"),
+        ("chirp:f_start_hz=0.001", r"f_start_hz = 0.001 is outside \[0.01, 40.95\] \(the range of SYSID_F_START\)"),
+        ("chirp:f_end_hz=50", r"f_end_hz = 50 is outside \[0.01, 40.95\] \(the range of SYSID_F_END\)"),
+        ("prbs:duration_s=500", r"duration_s = 500 is outside \[0.1, 409.5\] \(the range of SYSID_DURATION\)"),
+        ("chirp:start_s=-1", r"start_s = -1 is outside \[0, 1e\+07\] s"),
+        ("chirp:f_start_hz=6", r"sysid 'chirp:f_start_hz=6': excitation f_start_hz = 6 is above f_end_hz = 5"),
+    ],
+)
 def test_a_request_outside_the_contract_is_refused_naming_the_field(text: str, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         sysid_request(text)
@@ -52,9 +55,15 @@ def test_a_request_outside_the_contract_is_refused_naming_the_field(text: str, m
 
 @pytest.mark.parametrize("command", ["plant", "hil"])
 def test_a_bad_sysid_flag_is_a_one_line_error_exit_2(command: str) -> None:
-    out = subprocess.run([sys.executable, "-m", "duav", command, "--sysid", "chirp:amplitude_deg=20"],
-                         capture_output=True, text=True, cwd=ROOT, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "duav", command, "--sysid", "chirp:amplitude_deg=20"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
     assert out.returncode == 2
     assert out.stderr.strip() == (
         f"duav {command}: error: sysid 'chirp:amplitude_deg=20': amplitude_deg = 20 is outside [0.01, 10.23] (the "
-        "range of SYSID_AMPLITUDE)")
+        "range of SYSID_AMPLITUDE)"
+    )

@@ -99,6 +99,7 @@ def test_the_plans_are_made_once_per_reference_and_a_batch_shares_them() -> None
 
 # --- the controller core plans when it starts tracking a generated reference ---------------------------------------
 
+
 def test_a_configured_reference_is_planned_before_the_first_tick_and_followed_from_the_entry() -> None:
     h = Harness(law="tde-preview")
     law = h.core.law

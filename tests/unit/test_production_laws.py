@@ -20,8 +20,9 @@ ROOT = Path(__file__).resolve().parents[2]
 @pytest.fixture(scope="module")
 def realistic() -> dict[tuple[str, str], dict]:
     params = plant_params("realistic")
-    result = report.sweep(["tde-ismc", "smc", "tde-ismc-smooth", "smc-smooth"], list("abcd"), params,
-                          sim_settings(params))
+    result = report.sweep(
+        ["tde-ismc", "smc", "tde-ismc-smooth", "smc-smooth"], list("abcd"), params, sim_settings(params)
+    )
     return {(r["law"], r["reference"]): r for r in report.result_rows(result.records)}
 
 
@@ -45,8 +46,9 @@ def test_paper_laws_chatter_at_the_limits_as_the_issue_measured(realistic: dict)
         assert realistic[("smc", ref)]["saturated_share"] > 0.98
 
 
-@pytest.mark.parametrize(("law", "seed"), [("tde-ismc-smooth", 0), ("tde-ismc-smooth", 3), ("tde-ismc-smooth", 7),
-                                         ("smc-smooth", 0)])
+@pytest.mark.parametrize(
+    ("law", "seed"), [("tde-ismc-smooth", 0), ("tde-ismc-smooth", 3), ("tde-ismc-smooth", 7), ("smc-smooth", 0)]
+)
 def test_robustness_of_the_smooth_laws(law: str, seed: int) -> None:
     """200 draws of K, Q, P each in [0.5, 1.5] x nominal: none diverges, all track, p95 RMSE <= 2 deg, on every
     seed tried (README: seeds 0-4)."""
@@ -56,17 +58,50 @@ def test_robustness_of_the_smooth_laws(law: str, seed: int) -> None:
 
 
 def test_duav_robustness_json_and_plot(tmp_path: Path) -> None:
-    out = subprocess.run([sys.executable, "-m", "duav", "robustness", "--law", "tde-ismc-smooth,smc", "--draws", "8",
-                          "--json", "--plot", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "duav",
+            "robustness",
+            "--law",
+            "tde-ismc-smooth,smc",
+            "--draws",
+            "8",
+            "--json",
+            "--plot",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     docs = json.loads(out.stdout)
     assert [d["law"] for d in docs] == ["tde-ismc-smooth", "smc"]
-    keys = {"law", "plant", "reference", "draws", "seed", "spread", "diverged", "tracking_share", "rmse", "control_tv",
-            "saturated_share"}
+    keys = {
+        "law",
+        "plant",
+        "reference",
+        "draws",
+        "seed",
+        "spread",
+        "diverged",
+        "tracking_share",
+        "rmse",
+        "control_tv",
+        "saturated_share",
+    }
     for d in docs:
         assert set(d) == keys and set(d["rmse"]) == {"p5", "p50", "p95", "max"} and d["draws"] == 8
         assert set(d["control_tv"]) == set(d["saturated_share"]) == {"p50", "p95"}
     assert sorted(p.name for p in tmp_path.glob("*.png")) == ["robustness_smc.png", "robustness_tde-ismc-smooth.png"]
-    bad = subprocess.run([sys.executable, "-m", "duav", "robustness", "--spread", "1.5"], capture_output=True,
-                         text=True, cwd=ROOT, timeout=60)
+    bad = subprocess.run(
+        [sys.executable, "-m", "duav", "robustness", "--spread", "1.5"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "--spread" in bad.stderr

@@ -37,8 +37,7 @@ def test_sine_derivatives(name: str, t: float) -> None:
     spec = get_reference(name)
     r = evaluate(spec, np.array([t - H, t, t + H]))
     assert (r[0][2] - r[0][0]) / (2 * H) == pytest.approx(float(r[1][1]), abs=1e-5)
-    assert (r[1][2] - r[1][0]) / (2 * H) == pytest.approx(float(r[2][1]),
-                                                                                  abs=1e-4)
+    assert (r[1][2] - r[1][0]) / (2 * H) == pytest.approx(float(r[2][1]), abs=1e-4)
     w = 2 * math.pi / spec.period_s
     assert float(r[0][1]) == pytest.approx(spec.amplitude_deg * math.sin(w * t), abs=1e-9)
 

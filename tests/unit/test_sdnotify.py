@@ -121,8 +121,7 @@ def test_without_notify_socket_nothing_happens(monkeypatch: pytest.MonkeyPatch) 
     assert (n.sent, n.failures) == (0, 0)
 
 
-def test_from_environment_reads_os_environ_by_default(monkeypatch: pytest.MonkeyPatch,
-                                                      path_listener: Listener) -> None:
+def test_from_environment_reads_os_environ_by_default(monkeypatch: pytest.MonkeyPatch, path_listener: Listener) -> None:
     monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
     assert not Notifier.from_environment().enabled
     monkeypatch.setenv("NOTIFY_SOCKET", path_listener.notify_socket)
@@ -135,8 +134,12 @@ def test_from_environment_reads_os_environ_by_default(monkeypatch: pytest.Monkey
 
 
 def test_unset_environment_removes_the_variables_for_child_processes(path_listener: Listener) -> None:
-    env = {"NOTIFY_SOCKET": path_listener.notify_socket, "WATCHDOG_USEC": "1000000", "WATCHDOG_PID": "1",
-           "PATH": "/usr/bin"}
+    env = {
+        "NOTIFY_SOCKET": path_listener.notify_socket,
+        "WATCHDOG_USEC": "1000000",
+        "WATCHDOG_PID": "1",
+        "PATH": "/usr/bin",
+    }
     n = Notifier.from_environment(env, unset_environment=True)
     assert env == {"PATH": "/usr/bin"}
     assert n.ready()  # this process still notifies
@@ -190,8 +193,9 @@ def test_watchdog_falls_due_every_half_timeout_from_the_last_ping(path_listener:
 
 def test_watchdog_without_now_reads_the_given_clock(path_listener: Listener) -> None:
     clock = iter([10.0])
-    n = Notifier.from_environment({"NOTIFY_SOCKET": path_listener.notify_socket, "WATCHDOG_USEC": "200000"},
-                                  clock=lambda: next(clock))
+    n = Notifier.from_environment(
+        {"NOTIFY_SOCKET": path_listener.notify_socket, "WATCHDOG_USEC": "200000"}, clock=lambda: next(clock)
+    )
     assert n.watchdog()
     assert not n.watchdog_due(10.09) and n.watchdog_due(10.1)
 
@@ -228,8 +232,7 @@ def test_a_full_receive_queue_drops_instead_of_blocking(path_listener: Listener)
     """systemd not reading (hung, or busy) must not stall the control loop: sends never block."""
     n = notifier_for(path_listener)
     results: list[bool] = []
-    sender = threading.Thread(target=lambda: results.extend(n.notify(f"STATUS={i}") for i in range(5000)),
-                              daemon=True)
+    sender = threading.Thread(target=lambda: results.extend(n.notify(f"STATUS={i}") for i in range(5000)), daemon=True)
     started = time.monotonic()
     sender.start()
     sender.join(timeout=10)
@@ -248,6 +251,7 @@ def test_an_address_that_is_not_af_unix_turns_notifications_off(value: str) -> N
 
 def test_a_refused_af_unix_socket_turns_notifications_off(monkeypatch: pytest.MonkeyPatch) -> None:
     """Under RestrictAddressFamilies= without AF_UNIX socket() fails with EAFNOSUPPORT: run on, unsupervised."""
+
     def refused(*args: object, **kwargs: object) -> socket.socket:
         raise OSError(97, "Address family not supported by protocol")
 

@@ -91,14 +91,20 @@ def test_sensor_lag_is_scored_on_the_true_yaw() -> None:
 
 
 def test_json_cli_schema() -> None:
-    out = subprocess.run([sys.executable, "-m", "duav", "sim", "--json", "--duration", "2"],
-                         capture_output=True, text=True, check=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "duav", "sim", "--json", "--duration", "2"],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+    )
     doc = json.loads(out.stdout)  # exactly one JSON object: json.loads rejects trailing data
     assert isinstance(doc, dict)
     assert {"results", "paper", "units"} <= set(doc)
     assert len(doc["results"]) == 8
     assert {(r["law"], r["reference"]) for r in doc["results"]} == {
-        (law, ref) for law in ("tde-ismc", "smc") for ref in "abcd"}
+        (law, ref) for law in ("tde-ismc", "smc") for ref in "abcd"
+    }
     for row in doc["results"]:
         assert set(row) >= RESULT_KEYS
         assert row["diverged"] is False
@@ -138,8 +144,17 @@ def test_plot_writes_sixteen_pngs(tmp_path, capsys) -> None:
     json.loads(capsys.readouterr().out)
 
 
-@pytest.mark.parametrize("args", [["--reference", "x"], ["--duration", "-1"], ["--duration", "abc"],
-                                  ["--law", "pid"], ["--tde-filter", "-1"], ["--plant", "windy"]])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--reference", "x"],
+        ["--duration", "-1"],
+        ["--duration", "abc"],
+        ["--law", "pid"],
+        ["--tde-filter", "-1"],
+        ["--plant", "windy"],
+    ],
+)
 def test_bad_cli_input_exits_2(args: list[str], capsys) -> None:
     with pytest.raises(SystemExit) as exc:
         main(["sim", *args])
@@ -149,8 +164,9 @@ def test_bad_cli_input_exits_2(args: list[str], capsys) -> None:
 
 
 def test_bad_cli_input_subprocess() -> None:
-    out = subprocess.run([sys.executable, "-m", "duav", "sim", "--reference", "x"],
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "duav", "sim", "--reference", "x"], capture_output=True, text=True, timeout=60
+    )
     assert out.returncode == 2
     assert "--reference" in out.stderr and out.stdout == ""
 
@@ -173,16 +189,18 @@ RECORDING_REL = 1e-9
 SATURATED_SHARE_ABS = 1 / 20_000
 
 
-@pytest.mark.parametrize(("name", "kwargs"), [("paper", {}), ("wire", {"wire": True}),
-                                              ("realistic", {"plant": "realistic"})])
+@pytest.mark.parametrize(
+    ("name", "kwargs"), [("paper", {}), ("wire", {"wire": True}), ("realistic", {"plant": "realistic"})]
+)
 def test_the_paper_sweep_equals_its_recording(name: str, kwargs: dict) -> None:
     """Every figure of the sweep is the one recorded before the architecture change, within ``RECORDING_REL`` (what
     another CPU and other library releases make of the same arithmetic); what is exact by construction (the
     horizon, whether a run diverged) is compared exactly."""
     recording = json.loads((DATA / f"sweep_{name}.json").read_text())
     params = plant_params(kwargs.get("plant", "paper"))
-    result = report.sweep(["tde-ismc", "smc"], list("abcd"), params, sim_settings(params),
-                          wire=kwargs.get("wire", False))
+    result = report.sweep(
+        ["tde-ismc", "smc"], list("abcd"), params, sim_settings(params), wire=kwargs.get("wire", False)
+    )
     rows = report.result_rows(result.records)
     assert len(rows) == len(recording["results"]) == 8
     for got, want in zip(rows, recording["results"], strict=True):
@@ -214,8 +232,9 @@ def test_the_recording_tolerance_would_see_a_real_change() -> None:
 def test_literal_eq6_is_a_bounded_relay_limit_cycle_at_5_hz() -> None:
     """Issue 10 item 12: eq. (6) to the letter does not oscillate with growing amplitude; its sign term drives a
     bounded relay limit cycle at about 5.03 Hz, amplitude about 1.24e5 deg (the README's account)."""
-    rec = simulate("tde-ismc", ["c"], plant_params("paper"), sim_settings(plant_params("paper"), tde_filter_s=0.0),
-                   duration_s=20.0)[0]
+    rec = simulate(
+        "tde-ismc", ["c"], plant_params("paper"), sim_settings(plant_params("paper"), tde_filter_s=0.0), duration_s=20.0
+    )[0]
     u = rec.rudder_deg[:, 0]
     late, later = np.abs(u[12000:16000]).max(), np.abs(u[16000:20000]).max()
     assert later == pytest.approx(late, rel=0.01)  # settled, not growing
@@ -228,6 +247,7 @@ def test_literal_eq6_is_a_bounded_relay_limit_cycle_at_5_hz() -> None:
 
 
 # --- the representation chosen by the batch ----------------------------------------------------------------------
+
 
 def test_small_batches_run_on_floats_and_large_ones_on_arrays() -> None:
     assert on_floats(1) and on_floats(8) and on_floats(FLOAT_BATCH_MAX - 1)
@@ -243,16 +263,27 @@ def test_the_float_loop_equals_the_array_loop(law: str, plant: str, wire: bool) 
     commands where nothing rounds differently. Per-run true plants and the realistic IMU noise included."""
     params = plant_params(plant)
     specs = [get_reference(r) for r in "abcd"]
-    faults = Faults(k_scale=np.array([1.0, 0.7, 1.3, 1.0]), q_scale=np.array([1.0, 1.2, 0.8, 1.0]),
-                    p_scale=np.array([1.0, 0.9, 1.1, 1.4]))
+    faults = Faults(
+        k_scale=np.array([1.0, 0.7, 1.3, 1.0]),
+        q_scale=np.array([1.0, 1.2, 0.8, 1.0]),
+        p_scale=np.array([1.0, 0.9, 1.1, 1.4]),
+    )
     args = (law, specs, params, sim_settings(params))
     kw = {"n_steps": 3000, "wire": wire, "faults": faults}
     floats, arrays = closed_loop(*args, floats=True, **kw), closed_loop(*args, floats=False, **kw)  # type: ignore
     for b in range(4):
-        got = metrics.compute(floats.yaw_ref_deg[:, b] - floats.yaw_meas_deg[:, b], floats.rudder_deg[:, b, None],
-                              floats.saturated[:, b], 0.001)
-        want = metrics.compute(arrays.yaw_ref_deg[:, b] - arrays.yaw_meas_deg[:, b], arrays.rudder_deg[:, b, None],
-                               arrays.saturated[:, b], 0.001)
+        got = metrics.compute(
+            floats.yaw_ref_deg[:, b] - floats.yaw_meas_deg[:, b],
+            floats.rudder_deg[:, b, None],
+            floats.saturated[:, b],
+            0.001,
+        )
+        want = metrics.compute(
+            arrays.yaw_ref_deg[:, b] - arrays.yaw_meas_deg[:, b],
+            arrays.rudder_deg[:, b, None],
+            arrays.saturated[:, b],
+            0.001,
+        )
         for key, value in want.as_dict().items():
             assert getattr(got, key) == pytest.approx(value, rel=RECORDING_REL, abs=1e-12), (b, key)
     np.testing.assert_array_equal(floats.yaw_ref_deg, arrays.yaw_ref_deg)
@@ -274,5 +305,6 @@ def test_the_crossover_benchmark_times_both_representations() -> None:
 
     rows = bench.crossover(sizes=(1, 3), laws=("smc",), plants=("paper",), n_steps=20, repeats=1)
     assert [(r["plant"], r["law"], r["batch"]) for r in rows] == [("paper", "smc", 1), ("paper", "smc", 3)]
-    assert all(r["floats_us_per_step"] > 0 and r["arrays_us_per_step"] > 0 and r["arrays_over_floats"] > 0
-               for r in rows)
+    assert all(
+        r["floats_us_per_step"] > 0 and r["arrays_us_per_step"] > 0 and r["arrays_over_floats"] > 0 for r in rows
+    )

@@ -63,8 +63,9 @@ class ByHand:
                 self.i += DT * self.eh
             sigma = C * (self.df + PAR["K_n_per_s"] * self.eh + PAR["K_i_per_s2"] * self.i)  # S5
             nu = reach(sigma, PAR["K_sigma_deg_s2"])  # S6
-            raw = (C * self.af + PAR["K_n_per_s"] * C * self.df + PAR["K_i_per_s2"] * C * self.eh + nu) / K \
-                - self.lh / K  # S7
+            raw = (
+                C * self.af + PAR["K_n_per_s"] * C * self.df + PAR["K_i_per_s2"] * C * self.eh + nu
+            ) / K - self.lh / K  # S7
         else:
             s = C * (self.df + PAR["K_s_per_s"] * self.eh)
             nu = reach(s, PAR["K_sigma_deg_s2"])
@@ -159,8 +160,10 @@ def test_conditional_integration_freezes_while_limited_toward_the_limit() -> Non
 
 
 @settings(max_examples=20, deadline=None)
-@given(st.lists(st.tuples(*[st.floats(-40, 40)] * 5), min_size=2, max_size=12),
-       st.sampled_from(["tde-ismc-smooth", "smc-smooth"]))
+@given(
+    st.lists(st.tuples(*[st.floats(-40, 40)] * 5), min_size=2, max_size=12),
+    st.sampled_from(["tde-ismc-smooth", "smc-smooth"]),
+)
 def test_arrays_equal_floats_bit_for_bit(steps: list[tuple[float, ...]], name: str) -> None:
     s = ControllerSettings()
     limits = RudderLimits(35.0, 400.0, 0.01)

@@ -13,8 +13,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def duav(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "duav", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=120)
+    return subprocess.run([sys.executable, "-m", "duav", *args], capture_output=True, text=True, cwd=ROOT, timeout=120)
 
 
 def one_line_error(proc: subprocess.CompletedProcess[str], *names: str, rc: int = 2) -> None:
@@ -29,24 +28,36 @@ def one_line_error(proc: subprocess.CompletedProcess[str], *names: str, rc: int 
 def test_rudder_rate_limit_takes_a_number() -> None:
     """Item 2: --rudder-rate-limit refused every number but inf."""
     for value in ("100", "400.5", "inf"):
-        proc = duav("controller", "--interface", "virtual", "--channel", "x", "--duration", "0.2",
-                    "--rudder-rate-limit-deg-s", value)
+        proc = duav(
+            "controller",
+            "--interface",
+            "virtual",
+            "--channel",
+            "x",
+            "--duration",
+            "0.2",
+            "--rudder-rate-limit-deg-s",
+            value,
+        )
         assert proc.returncode == 0, proc.stderr
     one_line_error(duav("controller", "--rudder-rate-limit-deg-s", "-3"), "rudder_rate_limit_deg_s", "(0, inf]")
     one_line_error(duav("controller", "--rudder-rate-limit-deg-s", "fast"), "rudder_rate_limit_deg_s", "number")
 
 
-@pytest.mark.parametrize(("content", "names"), [
-    (None, ("is a directory",)),
-    (b"\x00\xff\xfe\x81", ("is not UTF-8", "c.toml")),
-    (b"controller = 5\n", ("controller = 5", "must be a section [controller]", "c.toml")),
-    (b"[controller]\nrate_hz = \n", ("is not valid TOML", "c.toml")),
-    (b"[limits]\nrate_hz = 100\n", ("unknown key 'rate_hz' in [limits]", "belongs in [controller]")),
-    (b"[gains]\nk_i = -1\n", ("[gains] k_i = -1", "[0, 1e+06]")),
-    (b"[controller]\nrecovery_frames = 2.5\n", ("recovery_frames", "whole number")),
-    (b"[controller]\nrate_hz = \"fast\"\n", ("rate_hz", "must be a number")),
-    (b"[other]\nx = 1\n", ("unknown section [other]",)),
-])
+@pytest.mark.parametrize(
+    ("content", "names"),
+    [
+        (None, ("is a directory",)),
+        (b"\x00\xff\xfe\x81", ("is not UTF-8", "c.toml")),
+        (b"controller = 5\n", ("controller = 5", "must be a section [controller]", "c.toml")),
+        (b"[controller]\nrate_hz = \n", ("is not valid TOML", "c.toml")),
+        (b"[limits]\nrate_hz = 100\n", ("unknown key 'rate_hz' in [limits]", "belongs in [controller]")),
+        (b"[gains]\nk_i = -1\n", ("[gains] k_i = -1", "[0, 1e+06]")),
+        (b"[controller]\nrecovery_frames = 2.5\n", ("recovery_frames", "whole number")),
+        (b'[controller]\nrate_hz = "fast"\n', ("rate_hz", "must be a number")),
+        (b"[other]\nx = 1\n", ("unknown section [other]",)),
+    ],
+)
 def test_bad_config_files_are_named(tmp_path: Path, content: bytes | None, names: tuple[str, ...]) -> None:
     """Items 3 and 5: a directory, a binary file, a value where a section belongs, and every refusal of the
     loader name the file or key and what is allowed."""
@@ -60,19 +71,35 @@ def test_missing_config_file_is_named(tmp_path: Path) -> None:
     one_line_error(duav("controller", "--config", str(tmp_path / "nope.toml")), "nope.toml", "does not exist")
 
 
-@pytest.mark.parametrize(("args", "names"), [
-    (("--duration", "0.0004"), ("--duration", "[0.001, 3600] s")),
-    (("--duration", "1e12"), ("--duration", "[0.001, 3600] s")),
-    (("--duration", "nan"), ("--duration",)),
-    (("--tde-filter", "inf"), ("--tde-filter",)),
-])
+@pytest.mark.parametrize(
+    ("args", "names"),
+    [
+        (("--duration", "0.0004"), ("--duration", "[0.001, 3600] s")),
+        (("--duration", "1e12"), ("--duration", "[0.001, 3600] s")),
+        (("--duration", "nan"), ("--duration",)),
+        (("--tde-filter", "inf"), ("--tde-filter",)),
+    ],
+)
 def test_sim_duration_is_bounded(args: tuple[str, ...], names: tuple[str, ...]) -> None:
     """Item 3: --duration 0.0004 was an IndexError, 1e12 a 7 PiB allocation."""
     one_line_error(duav("sim", *args), *names)
 
 
-@pytest.mark.parametrize("fault", ["silence=nan:1", "silence=0:nan", "noise=nan:1:1", "noise=0:1:inf", "drop=nan",
-                                   "delay=inf", "kscale=nan", "stuck=2:nan", "silence=-1:1", "noise=0:1e9:1"])
+@pytest.mark.parametrize(
+    "fault",
+    [
+        "silence=nan:1",
+        "silence=0:nan",
+        "noise=nan:1:1",
+        "noise=0:1:inf",
+        "drop=nan",
+        "delay=inf",
+        "kscale=nan",
+        "stuck=2:nan",
+        "silence=-1:1",
+        "noise=0:1e9:1",
+    ],
+)
 def test_fault_fields_must_be_finite_and_in_range(fault: str) -> None:
     """Item 4: NaN and inf in fault specs were taken."""
     for command in ("plant", "hil"):

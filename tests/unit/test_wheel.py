@@ -19,18 +19,29 @@ def venv(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     dist, env, src = (tmp_path_factory.mktemp(n) for n in ("dist", "venv", "src"))
     # built from the checkout's files alone: a stale build/ directory (setuptools never empties it) would carry
     # modules that no longer exist into the wheel
-    files = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
-                           capture_output=True, check=True, timeout=60).stdout.decode().split("\0")
+    files = (
+        subprocess.run(
+            ["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
+            cwd=ROOT,
+            capture_output=True,
+            check=True,
+            timeout=60,
+        )
+        .stdout.decode()
+        .split("\0")
+    )
     for name in filter(None, files):
         if (ROOT / name).is_file():
             (src / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(ROOT / name, src / name)
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(dist), str(src)], check=True,
-                   timeout=300)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(dist), str(src)], check=True, timeout=300
+    )
     (wheel,) = dist.glob("duav-*.whl")
     subprocess.run([sys.executable, "-m", "venv", str(env)], check=True, timeout=120)
-    subprocess.run([str(env / "bin" / "pip"), "install", "-q", "--disable-pip-version-check", str(wheel)],
-                   check=True, timeout=600)
+    subprocess.run(
+        [str(env / "bin" / "pip"), "install", "-q", "--disable-pip-version-check", str(wheel)], check=True, timeout=600
+    )
     return wheel, env
 
 
@@ -58,13 +69,19 @@ def test_the_installed_duav_runs_from_any_directory(venv: tuple[Path, Path], tmp
     busload = subprocess.run([str(duav), "busload"], capture_output=True, text=True, cwd=tmp_path, timeout=60)
     assert busload.returncode == 0, busload.stderr
     assert "RUDDER_CMD" in busload.stdout and "total" in busload.stdout
-    ctrl = subprocess.run([str(duav), "controller", "--interface", "virtual", "--channel", "wheel", "--duration",
-                           "0.3", "--autostart"], capture_output=True, text=True, cwd=tmp_path, timeout=60)
+    ctrl = subprocess.run(
+        [str(duav), "controller", "--interface", "virtual", "--channel", "wheel", "--duration", "0.3", "--autostart"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=60,
+    )
     assert ctrl.returncode == 0, ctrl.stderr
     assert "summary: ticks" in ctrl.stderr
     code = "from firmware_py.wire import dbc; print(dbc.dbc_path())"
-    where = subprocess.run([str(env / "bin" / "python"), "-c", code], capture_output=True, text=True, cwd=tmp_path,
-                           timeout=60)
+    where = subprocess.run(
+        [str(env / "bin" / "python"), "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=60
+    )
     assert str(env) in where.stdout and where.stdout.strip().endswith("firmware_py/dbc/duav.dbc")
     # a controller-only install: the HIL commands say what they miss instead of a traceback
     sim = subprocess.run([str(duav), "sim"], capture_output=True, text=True, cwd=tmp_path, timeout=60)

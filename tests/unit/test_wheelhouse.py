@@ -14,8 +14,9 @@ PINS = wh.read_pins(wh.CONSTRAINTS.read_text())
 ROOTS = wh.project_dependencies(wh.PYPROJECT.read_text())
 
 
-def closure(roots: list[str] = ROOTS, pins: dict[str, str] = PINS, requires=wh.installed_requires,
-            machine: str = "aarch64") -> wh.Closure:
+def closure(
+    roots: list[str] = ROOTS, pins: dict[str, str] = PINS, requires=wh.installed_requires, machine: str = "aarch64"
+) -> wh.Closure:
     return wh.runtime_closure(roots, pins, requires, TABLE.get, machine)
 
 
@@ -25,7 +26,8 @@ def test_every_runtime_dependency_of_this_checkout_has_an_arm64_route():
     assert wh.route_problems(found.versions, TABLE, wh.BUILD_RULES) == []
     # the closure is the controller's, not the harness's: the firmware's libraries in, the HIL's and tests' out
     assert {"numpy", "python-can", "cantools", "autosar-e2e", "hdrhistogram", "daqp", "bitstruct"} <= set(
-        found.versions)
+        found.versions
+    )
     assert not {"scipy", "matplotlib", "clarabel", "pytest", "hypothesis"} & set(found.versions)
     assert found.versions["numpy"] == PINS["numpy"]
 
@@ -55,6 +57,7 @@ def test_a_pin_moved_to_a_version_not_known_to_have_an_arm64_wheel_fails():
 
 def test_a_new_transitive_dependency_fails():
     """cantools growing a requirement is caught as well as pyproject.toml growing one."""
+
     def requires(name: str) -> list[str] | None:
         if name == "cantools":
             return [*(wh.installed_requires(name) or []), "lz4>=4"]
@@ -73,13 +76,21 @@ def test_a_build_rule_covers_its_package_at_any_pin():
     assert [p.split(":")[0] for p in wh.route_problems(found.versions, TABLE, del_rule)] == ["autosar-e2e==1.1.0"]
 
 
-@pytest.mark.parametrize(("marker", "kept"), [('; sys_platform == "win32"', False),
-                                              ('; platform_machine == "aarch64"', True),
-                                              ('; python_version < "3.10"', False),
-                                              ('; extra == "plot"', False)])
+@pytest.mark.parametrize(
+    ("marker", "kept"),
+    [
+        ('; sys_platform == "win32"', False),
+        ('; platform_machine == "aarch64"', True),
+        ('; python_version < "3.10"', False),
+        ('; extra == "plot"', False),
+    ],
+)
 def test_markers_are_those_of_the_board(marker, kept):
-    found = closure([*ROOTS, "zstandard>=0.23" + marker], {**PINS, "zstandard": "0.23.0"},
-                    lambda n: [] if n == "zstandard" else wh.installed_requires(n))
+    found = closure(
+        [*ROOTS, "zstandard>=0.23" + marker],
+        {**PINS, "zstandard": "0.23.0"},
+        lambda n: [] if n == "zstandard" else wh.installed_requires(n),
+    )
     assert ("zstandard" in found.versions) is kept
 
 
@@ -88,15 +99,18 @@ def test_a_pin_that_breaks_a_requirement_is_reported():
     assert any(p.startswith("numpy==1.20.0 does not satisfy numpy>=1.26") for p in found.problems)
 
 
-@pytest.mark.parametrize(("filename", "machine", "fits"), [
-    ("numpy-2.4.6-cp311-cp311-manylinux_2_27_aarch64.manylinux_2_28_aarch64.whl", "aarch64", True),
-    ("numpy-2.4.6-cp311-cp311-manylinux_2_27_x86_64.manylinux_2_28_x86_64.whl", "aarch64", False),
-    ("numpy-2.4.6-cp312-cp312-manylinux_2_27_aarch64.whl", "aarch64", False),
-    ("autosar_e2e-1.0.0-cp311-abi3-manylinux1_x86_64.whl", "x86_64", True),
-    ("autosar_e2e-1.0.0-cp311-cp311-linux_aarch64.whl", "aarch64", True),
-    ("cantools-45.1.0-py3-none-any.whl", "aarch64", True),
-    ("pbr-7.1.3-py2.py3-none-any.whl", "x86_64", True),
-])
+@pytest.mark.parametrize(
+    ("filename", "machine", "fits"),
+    [
+        ("numpy-2.4.6-cp311-cp311-manylinux_2_27_aarch64.manylinux_2_28_aarch64.whl", "aarch64", True),
+        ("numpy-2.4.6-cp311-cp311-manylinux_2_27_x86_64.manylinux_2_28_x86_64.whl", "aarch64", False),
+        ("numpy-2.4.6-cp312-cp312-manylinux_2_27_aarch64.whl", "aarch64", False),
+        ("autosar_e2e-1.0.0-cp311-abi3-manylinux1_x86_64.whl", "x86_64", True),
+        ("autosar_e2e-1.0.0-cp311-cp311-linux_aarch64.whl", "aarch64", True),
+        ("cantools-45.1.0-py3-none-any.whl", "aarch64", True),
+        ("pbr-7.1.3-py2.py3-none-any.whl", "x86_64", True),
+    ],
+)
 def test_wheel_fits_the_board(filename, machine, fits):
     assert wh.wheel_fits(filename, machine) is fits
 

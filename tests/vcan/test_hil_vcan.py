@@ -53,8 +53,13 @@ def duav(*args: str) -> list[str]:
 
 def hil_json(*args: str, timeout: float = 900, channel: str = "vcan0") -> dict:
     """Run ``duav hil`` on ``channel``; its JSON report plus the nodes' logs (``stderr``)."""
-    out = forkserver.run(duav("hil", "--interface", "socketcan", "--channel", channel, "--json", *args),
-                         capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    out = forkserver.run(
+        duav("hil", "--interface", "socketcan", "--channel", channel, "--json", *args),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     doc = json.loads(out.stdout)
     if isinstance(doc, list):  # several laws: one object each
@@ -62,19 +67,43 @@ def hil_json(*args: str, timeout: float = 900, channel: str = "vcan0") -> dict:
     return {**doc, "stderr": out.stderr}
 
 
-def sim_metrics(reference: str, law: str, duration_s: float, wire: bool, dt_s: float = 0.001,
-                plant: str = "paper", reference_source: str = "setpoint") -> dict:
+def sim_metrics(
+    reference: str,
+    law: str,
+    duration_s: float,
+    wire: bool,
+    dt_s: float = 0.001,
+    plant: str = "paper",
+    reference_source: str = "setpoint",
+) -> dict:
     """``duav sim --json`` of one run, as a user would type it (through the fork server: this process never pays
     for scipy in the emulated guest); the figures of the measured yaw, what crosses the bus."""
-    argv = duav("sim", "--json", "--reference", reference, "--law", law, "--duration", str(duration_s), "--plant",
-                plant, "--rate-hz", str(1 / dt_s), "--reference-source", reference_source,
-                *(["--wire"] if wire else []))
+    argv = duav(
+        "sim",
+        "--json",
+        "--reference",
+        reference,
+        "--law",
+        law,
+        "--duration",
+        str(duration_s),
+        "--plant",
+        plant,
+        "--rate-hz",
+        str(1 / dt_s),
+        "--reference-source",
+        reference_source,
+        *(["--wire"] if wire else []),
+    )
     out = forkserver.run(argv, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     (row,) = json.loads(out.stdout)["results"]
-    return {"rmse_measured": row["rmse_measured"], "itae_measured": row["itae_measured"],
-            "control_tv": row["control_tv"],
-            "samples": round(row["horizon_s"] * (1 / dt_s))}
+    return {
+        "rmse_measured": row["rmse_measured"],
+        "itae_measured": row["itae_measured"],
+        "control_tv": row["control_tv"],
+        "samples": round(row["horizon_s"] * (1 / dt_s)),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -116,8 +145,14 @@ class Lockstep:
     reference_source: str = "setpoint"
 
 
-PAPER_RUNS = [Lockstep("c", "tde-ismc", watched=True), Lockstep("c", "smc"), Lockstep("d", "tde-ismc"),
-              Lockstep("d", "smc"), Lockstep("c", "tde-ismc-smooth"), Lockstep("c", "smc-smooth")]
+PAPER_RUNS = [
+    Lockstep("c", "tde-ismc", watched=True),
+    Lockstep("c", "smc"),
+    Lockstep("d", "tde-ismc"),
+    Lockstep("d", "smc"),
+    Lockstep("c", "tde-ismc-smooth"),
+    Lockstep("c", "smc-smooth"),
+]
 # long enough for the paper law's chattering to show (TV ratio 0.43 at 1.5 s, 0.65 at 1.25 s)
 REALISTIC_RUNS = {law: Lockstep("c", law, plant="realistic", duration_s=1.5) for law in ("tde-ismc", "tde-ismc-smooth")}
 # the preview law plans on a reference the controller generates (CTRL_CMD REFERENCE C), once per process
@@ -140,15 +175,26 @@ def _run_lockstep(run: Lockstep, channels: queue.Queue[str], artifacts: Path) ->
     dump = artifacts / f"lockstep_{run.reference}-{run.law}-{run.plant}.candump.log" if run.watched else None
     try:
         with watching(channel, dump) if dump else contextlib.nullcontext():
-            got = hil_json("--lockstep", "--plant", run.plant, "--reference", run.reference, "--law", run.law,
-                           "--duration", str(run.duration_s), "--reference-source", run.reference_source,
-                           channel=channel)
+            got = hil_json(
+                "--lockstep",
+                "--plant",
+                run.plant,
+                "--reference",
+                run.reference,
+                "--law",
+                run.law,
+                "--duration",
+                str(run.duration_s),
+                "--reference-source",
+                run.reference_source,
+                channel=channel,
+            )
     finally:
         channels.put(channel)
-    want = sim_metrics(run.reference, run.law, run.duration_s, wire=True, plant=run.plant,
-                       reference_source=run.reference_source)
-    print(f"\nlockstep {run.reference}/{run.law}/{run.plant} on {channel}: {time.monotonic() - t0:.1f} s",
-          flush=True)
+    want = sim_metrics(
+        run.reference, run.law, run.duration_s, wire=True, plant=run.plant, reference_source=run.reference_source
+    )
+    print(f"\nlockstep {run.reference}/{run.law}/{run.plant} on {channel}: {time.monotonic() - t0:.1f} s", flush=True)
     return LockstepResult(got, want, channel, dump)
 
 
@@ -171,13 +217,16 @@ def lockstep_runs(vcan_channels: list[str], artifacts: Path) -> dict[Lockstep, L
 
 
 def test_lockstep_of_the_preview_law_on_a_generated_reference_equals_sim(
-        lockstep_runs: dict[Lockstep, LockstepResult]) -> None:
+    lockstep_runs: dict[Lockstep, LockstepResult],
+) -> None:
     """tde-preview on vcan0, the controller generating (c) and planning once in its process, equals duav sim --wire
     --reference-source generated, as the other laws equal theirs."""
     res = lockstep_runs[PREVIEW_RUN]
     got, want = res.got, res.want
-    print(f"\npreview c/tde-preview on {res.channel}: HIL rmse {got['rmse_measured']:.9f} tv {got['control_tv']:.3f}; "
-          f"sim --wire rmse {want['rmse_measured']:.9f} tv {want['control_tv']:.3f}")
+    print(
+        f"\npreview c/tde-preview on {res.channel}: HIL rmse {got['rmse_measured']:.9f} tv {got['control_tv']:.3f}; "
+        f"sim --wire rmse {want['rmse_measured']:.9f} tv {want['control_tv']:.3f}"
+    )
     assert got["samples"] == want["samples"]
     for key in ("rmse_measured", "itae_measured", "control_tv"):
         assert got[key] == pytest.approx(want[key], rel=1e-6), key
@@ -185,13 +234,16 @@ def test_lockstep_of_the_preview_law_on_a_generated_reference_equals_sim(
 
 
 def test_lockstep_of_the_preview_law_on_streamed_setpoints_equals_sim(
-        lockstep_runs: dict[Lockstep, LockstepResult]) -> None:
+    lockstep_runs: dict[Lockstep, LockstepResult],
+) -> None:
     """tde-preview on vcan0 with the reference streamed as YAW_SETPOINT (the flight case: it recognises the sine of
     (d) from the angle, rate and acceleration on the wire) equals duav sim --wire, as the other laws do."""
     res = lockstep_runs[FLIGHT_RUN]
     got, want = res.got, res.want
-    print(f"\nflight d/tde-preview on {res.channel}: HIL rmse {got['rmse_measured']:.9f} tv {got['control_tv']:.3f}; "
-          f"sim --wire rmse {want['rmse_measured']:.9f} tv {want['control_tv']:.3f}")
+    print(
+        f"\nflight d/tde-preview on {res.channel}: HIL rmse {got['rmse_measured']:.9f} tv {got['control_tv']:.3f}; "
+        f"sim --wire rmse {want['rmse_measured']:.9f} tv {want['control_tv']:.3f}"
+    )
     assert got["samples"] == want["samples"]
     for key in ("rmse_measured", "itae_measured", "control_tv"):
         assert got[key] == pytest.approx(want[key], rel=1e-6), key
@@ -202,9 +254,11 @@ def test_lockstep_of_the_preview_law_on_streamed_setpoints_equals_sim(
 def test_lockstep_equals_sim(run: Lockstep, lockstep_runs: dict[Lockstep, LockstepResult]) -> None:
     res = lockstep_runs[run]
     got, want = res.got, res.want
-    print(f"\n{run.reference}/{run.law} on {res.channel}: HIL rmse {got['rmse_measured']:.9f} "
-          f"itae {got['itae_measured']:.9f}; "
-          f"sim --wire rmse {want['rmse_measured']:.9f} itae {want['itae_measured']:.9f}")
+    print(
+        f"\n{run.reference}/{run.law} on {res.channel}: HIL rmse {got['rmse_measured']:.9f} "
+        f"itae {got['itae_measured']:.9f}; "
+        f"sim --wire rmse {want['rmse_measured']:.9f} itae {want['itae_measured']:.9f}"
+    )
     assert got["samples"] == want["samples"]
     assert got["rmse_measured"] == pytest.approx(want["rmse_measured"], rel=1e-6)
     assert got["itae_measured"] == pytest.approx(want["itae_measured"], rel=1e-6)
@@ -213,8 +267,13 @@ def test_lockstep_equals_sim(run: Lockstep, lockstep_runs: dict[Lockstep, Lockst
     assert "TRACKING" in got["controller_states"]
     # the person watching with candump saw the same run: cantools decodes it and duav metrics scores it the same
     if res.candump is not None:
-        dec = forkserver.run([sys.executable, "-m", "cantools", "decode", str(ROOT / "dbc" / "duav.dbc")],
-                             stdin=res.candump.open(), capture_output=True, text=True, timeout=600)
+        dec = forkserver.run(
+            [sys.executable, "-m", "cantools", "decode", str(ROOT / "dbc" / "duav.dbc")],
+            stdin=res.candump.open(),
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         assert dec.returncode == 0, dec.stderr[-2000:]
         assert "RUDDER_CMD(" in dec.stdout and "YAW_FEEDBACK(" in dec.stdout and "CTRL_STATUS(" in dec.stdout
         rep = score_log(res.candump).as_dict()
@@ -223,12 +282,37 @@ def test_lockstep_equals_sim(run: Lockstep, lockstep_runs: dict[Lockstep, Lockst
 
 
 def _controller_plant(rate_hz: float, reference: str, duration_s: float, log: Path, extra: tuple[str, ...] = ()):
-    ctrl = forkserver.popen(duav("controller", "--interface", "socketcan", "--channel", "vcan0", "--rate-hz",
-                                 str(rate_hz), "--rudder-limit-deg", "40.95", "--rudder-rate-limit-deg-s", "inf",
-                                 *extra),
-                            stderr=log.open("w"), cwd=ROOT)
-    return ctrl, duav("plant", "--interface", "socketcan", "--channel", "vcan0", "--rate-hz", str(rate_hz),
-                      "--reference", reference, "--duration", str(duration_s))
+    ctrl = forkserver.popen(
+        duav(
+            "controller",
+            "--interface",
+            "socketcan",
+            "--channel",
+            "vcan0",
+            "--rate-hz",
+            str(rate_hz),
+            "--rudder-limit-deg",
+            "40.95",
+            "--rudder-rate-limit-deg-s",
+            "inf",
+            *extra,
+        ),
+        stderr=log.open("w"),
+        cwd=ROOT,
+    )
+    return ctrl, duav(
+        "plant",
+        "--interface",
+        "socketcan",
+        "--channel",
+        "vcan0",
+        "--rate-hz",
+        str(rate_hz),
+        "--reference",
+        reference,
+        "--duration",
+        str(duration_s),
+    )
 
 
 def _wait_for_frame(frame_id: int, what: str, timeout_s: float = 300) -> None:
@@ -256,10 +340,12 @@ def test_realtime_run_tracks_within_bound(vcan_channel: str) -> None:
     duration = 6.0
     got = hil_json("--law", "tde-ismc", "--reference", "c", "--rate-hz", str(RATE_HZ), "--duration", str(duration))
     bound = sim_metrics("c", "tde-ismc", duration, wire=True, dt_s=1 / RATE_HZ)
-    print(f"\nreal time at {RATE_HZ:g} Hz ({WHERE}): RMSE {got['rmse_measured']:.4f} deg "
-          f"(lockstep sim at that rate {bound['rmse_measured']:.4f}), "
-          f"controller overruns {got['controller_overruns']}, "
-          f"latency {got['latency_us']}, rates {got['rates_hz']}")
+    print(
+        f"\nreal time at {RATE_HZ:g} Hz ({WHERE}): RMSE {got['rmse_measured']:.4f} deg "
+        f"(lockstep sim at that rate {bound['rmse_measured']:.4f}), "
+        f"controller overruns {got['controller_overruns']}, "
+        f"latency {got['latency_us']}, rates {got['rates_hz']}"
+    )
     # documented bound (README): the exactness is lockstep's; real time must *track*, i.e. at most half the
     # error of not moving at all (the reference's RMS over the run, 6.6 deg: bound 3.3 deg). Measured in the VM:
     # 1.28-1.87 deg on a quiet host, 2.96 deg with the host's second core busy (the guest then loses ticks);
@@ -301,8 +387,10 @@ def test_killing_the_plant_failsafe_then_recovery(vcan_channel: str, candump: Pa
     after = [(t, m) for t, m in frames if last_fb < t < resumed]
     neutral = next(t for t, m in after if isinstance(m, RudderCmd) and m.rudder_deg == (0.0,) * 4)
     period = 1 / RATE_HZ
-    print(f"\nneutral RUDDER_CMD {1000 * (neutral - last_fb):.1f} ms after the last feedback "
-          f"(timeout {timeout_ms:g} ms + one period {1000 * period:g} ms)")
+    print(
+        f"\nneutral RUDDER_CMD {1000 * (neutral - last_fb):.1f} ms after the last feedback "
+        f"(timeout {timeout_ms:g} ms + one period {1000 * period:g} ms)"
+    )
     slack = 0.05 if IN_VM else 0.005  # scheduling slack of the host (documented in the README)
     assert neutral - last_fb <= timeout_ms / 1000 + period + slack
     fs = [m for t, m in after if isinstance(m, CtrlStatus)]
@@ -337,12 +425,12 @@ print(n_crc, n_stale)
 
 def test_garbage_on_the_bus_is_rejected_and_tracking_continues(vcan_channel: str, artifacts: Path) -> None:
     cangen = subprocess.Popen(["cangen", vcan_channel, "-g", "20", "-I", "r", "-L", "r", "-D", "r"])
-    inj = forkserver.popen([sys.executable, "-c", INJECTOR, "600", str(FEEDBACK_ID)], stdout=subprocess.PIPE,
-                           text=True)
+    inj = forkserver.popen([sys.executable, "-c", INJECTOR, "600", str(FEEDBACK_ID)], stdout=subprocess.PIPE, text=True)
     try:
         log = artifacts / "garbage.log"
-        got = hil_json("--law", "tde-ismc", "--lockstep", "--reference", "c", "--duration", str(LOCKSTEP_S), "--log",
-                       str(log))
+        got = hil_json(
+            "--law", "tde-ismc", "--lockstep", "--reference", "c", "--duration", str(LOCKSTEP_S), "--log", str(log)
+        )
     finally:
         cangen.send_signal(signal.SIGINT)
         cangen.wait(timeout=10)
@@ -350,8 +438,10 @@ def test_garbage_on_the_bus_is_rejected_and_tracking_continues(vcan_channel: str
         inj.wait(timeout=10)
     want = sim_metrics("c", "tde-ismc", LOCKSTEP_S, wire=True)
     rejected = got["e2e_errors"]
-    print(f"\ngarbage: rejections seen in the recording {rejected}; CTRL_STATUS REJECTED_FRAMES "
-          f"{got['controller_rejected_frames']}")
+    print(
+        f"\ngarbage: rejections seen in the recording {rejected}; CTRL_STATUS REJECTED_FRAMES "
+        f"{got['controller_rejected_frames']}"
+    )
     assert rejected.get("UNKNOWN_ID", 0) > 0
     # a replayed feedback frame is STALE_COUNTER if it arrives before the next genuine one, else COUNTER_JUMP
     replays = rejected.get("STALE_COUNTER", 0) + rejected.get("COUNTER_JUMP", 0)
@@ -361,21 +451,51 @@ def test_garbage_on_the_bus_is_rejected_and_tracking_continues(vcan_channel: str
     for reason in ("UNKNOWN_ID", "CRC_MISMATCH"):
         assert reason in summary, summary  # counted by reason in the controller too
     assert "STALE_COUNTER" in summary or "COUNTER_JUMP" in summary, summary
-    assert got["rmse_measured"] == pytest.approx(want["rmse_measured"], rel=1e-6), \
+    assert got["rmse_measured"] == pytest.approx(want["rmse_measured"], rel=1e-6), (
         "garbage must not change what the law computes"
+    )
 
 
 def test_lockstep_by_hand_equals_the_simulator(vcan_channel: str, candump: Path) -> None:
     """Issue 10 item 8: the README's two commands, a controller in feedback timing with its default timeouts and
     the plant's servo limits beside ``duav plant --lockstep``, track as the simulator does, without flapping."""
     ctrl_log = candump.with_suffix(".controller.txt")
-    ctrl = forkserver.popen(duav("controller", "--interface", "socketcan", "--channel", "vcan0", "--timing", "feedback",
-                                 "--rudder-limit-deg", "40.95", "--rudder-rate-limit-deg-s", "inf"),
-                            stderr=ctrl_log.open("w"), cwd=ROOT)
+    ctrl = forkserver.popen(
+        duav(
+            "controller",
+            "--interface",
+            "socketcan",
+            "--channel",
+            "vcan0",
+            "--timing",
+            "feedback",
+            "--rudder-limit-deg",
+            "40.95",
+            "--rudder-rate-limit-deg-s",
+            "inf",
+        ),
+        stderr=ctrl_log.open("w"),
+        cwd=ROOT,
+    )
     try:
-        plant = forkserver.run(duav("plant", "--interface", "socketcan", "--channel", "vcan0", "--lockstep",
-                                    "--reference", "c", "--duration", str(LOCKSTEP_S)),
-                               capture_output=True, text=True, cwd=ROOT, timeout=900)
+        plant = forkserver.run(
+            duav(
+                "plant",
+                "--interface",
+                "socketcan",
+                "--channel",
+                "vcan0",
+                "--lockstep",
+                "--reference",
+                "c",
+                "--duration",
+                str(LOCKSTEP_S),
+            ),
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            timeout=900,
+        )
         assert plant.returncode == 0, plant.stderr[-2000:]
     finally:
         ctrl.send_signal(signal.SIGTERM)
@@ -384,8 +504,10 @@ def test_lockstep_by_hand_equals_the_simulator(vcan_channel: str, candump: Path)
     got = score_log(candump).as_dict()
     want = sim_metrics("c", "tde-ismc", LOCKSTEP_S, wire=True)
     log = ctrl_log.read_text()
-    print(f"\nby hand: bus rmse {got['rmse_measured']:.9f}, sim --wire {want['rmse_measured']:.9f}; controller states "
-          f"{got['controller_states']}")
+    print(
+        f"\nby hand: bus rmse {got['rmse_measured']:.9f}, sim --wire {want['rmse_measured']:.9f}; controller states "
+        f"{got['controller_states']}"
+    )
     assert ctrl.returncode == 0, log[-2000:]
     assert got["samples"] == want["samples"]
     assert got["rmse_measured"] == pytest.approx(want["rmse_measured"], rel=1e-6)
@@ -393,7 +515,8 @@ def test_lockstep_by_hand_equals_the_simulator(vcan_channel: str, candump: Path)
 
 
 def test_smooth_law_halves_the_control_tv_in_lockstep_on_the_realistic_plant(
-        lockstep_runs: dict[Lockstep, LockstepResult]) -> None:
+    lockstep_runs: dict[Lockstep, LockstepResult],
+) -> None:
     """Issue 11: in duav hil --lockstep --plant realistic the smooth law's control TV is at most half the paper
     law's, and both equal the simulator."""
     for law, run in REALISTIC_RUNS.items():
@@ -401,8 +524,10 @@ def test_smooth_law_halves_the_control_tv_in_lockstep_on_the_realistic_plant(
         assert got["rmse_measured"] == pytest.approx(want["rmse_measured"], rel=1e-6), law
         assert got["control_tv"] == pytest.approx(want["control_tv"], rel=1e-6), law
     paper, smooth = (lockstep_runs[REALISTIC_RUNS[law]].got["control_tv"] for law in ("tde-ismc", "tde-ismc-smooth"))
-    print(f"\nrealistic lockstep, {REALISTIC_RUNS['tde-ismc'].duration_s:g} s of (c): control TV paper "
-          f"{paper:.1f} deg, smooth {smooth:.1f} deg")
+    print(
+        f"\nrealistic lockstep, {REALISTIC_RUNS['tde-ismc'].duration_s:g} s of (c): control TV paper "
+        f"{paper:.1f} deg, smooth {smooth:.1f} deg"
+    )
     assert smooth <= 0.5 * paper
 
 

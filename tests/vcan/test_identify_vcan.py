@@ -40,25 +40,51 @@ def test_identify_from_a_candump_log_of_a_lockstep_excitation_run_on_vcan0(vcan_
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     dump, recorded = ARTIFACTS / "identify.candump.log", ARTIFACTS / "identify.blf"
     with watching(vcan_channel, dump):
-        got = hil_json("--lockstep", "--plant", "realistic", "--law", "tde-ismc-smooth", "--reference", "c",
-                       "--rate-hz", str(RATE_HZ), "--duration", "22", "--sysid", SYSID, "--log", str(recorded),
-                       timeout=1800, channel=vcan_channel)
+        got = hil_json(
+            "--lockstep",
+            "--plant",
+            "realistic",
+            "--law",
+            "tde-ismc-smooth",
+            "--reference",
+            "c",
+            "--rate-hz",
+            str(RATE_HZ),
+            "--duration",
+            "22",
+            "--sysid",
+            SYSID,
+            "--log",
+            str(recorded),
+            timeout=1800,
+            channel=vcan_channel,
+        )
     assert got["samples"] == 22 * RATE_HZ and got["e2e_errors"] == {} and got["frames"]["SYSID_CMD"] == 200
     doc = identify_json(dump)
     p = PLANTS["realistic"]
     truth = {"k": p.k_deg_s2_per_deg, "q": p.q_per_s, "p": p.p_per_s2, "rudder_lag_s": p.lag_time_constant_s}
-    print(f"\nidentified on vcan0 at {RATE_HZ:g} Hz from candump -L: " + ", ".join(
-        f"{n} {doc[n]['value']:.6g} ± {doc[n]['stderr']:.2g} ({100 * (doc[n]['value'] / v - 1):+.3f} %)"
-        for n, v in truth.items()) + f", delay {doc['delay_samples']}, validation {doc['validation']}", flush=True)
+    print(
+        f"\nidentified on vcan0 at {RATE_HZ:g} Hz from candump -L: "
+        + ", ".join(
+            f"{n} {doc[n]['value']:.6g} ± {doc[n]['stderr']:.2g} ({100 * (doc[n]['value'] / v - 1):+.3f} %)"
+            for n, v in truth.items()
+        )
+        + f", delay {doc['delay_samples']}, validation {doc['validation']}",
+        flush=True,
+    )
     for name, value in truth.items():
         assert abs(doc[name]["value"] / value - 1) <= TOLERANCE[name], (name, doc[name])
     assert doc["delay_samples"] == p.transport_delay_samples and doc["lockstep"] is True
     assert doc["dt_s"] == pytest.approx(1 / RATE_HZ)
+
     # duav hil's own recording (.blf, python-can's writer) is the same run: the same frames in timestamp order (the
     # order duav identify reads them in: two sockets on a two-vCPU guest may receive two senders' frames in turns)
     def frames(path: Path) -> list[tuple[int, bytes]]:
-        return [(m.arbitration_id, bytes(m.data)) for m in sorted(CanLog(path), key=lambda m: m.timestamp)
-                if m.arbitration_id in (dbc.frame_id("RUDDER_CMD"), dbc.frame_id("YAW_FEEDBACK"))]
+        return [
+            (m.arbitration_id, bytes(m.data))
+            for m in sorted(CanLog(path), key=lambda m: m.timestamp)
+            if m.arbitration_id in (dbc.frame_id("RUDDER_CMD"), dbc.frame_id("YAW_FEEDBACK"))
+        ]
 
     watched = frames(dump)
     assert frames(recorded) == watched and len(watched) >= 2 * 22 * RATE_HZ

@@ -101,9 +101,7 @@ def _percentile(sorted_vals: list[float], q: float) -> float:
     return sorted_vals[idx]
 
 
-def test_round_trip_percentiles(
-    bus_pair: tuple[can.BusABC, can.BusABC], capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_round_trip_percentiles(bus_pair: tuple[can.BusABC, can.BusABC], capsys: pytest.CaptureFixture[str]) -> None:
     """Print send→recv latency percentiles (µs) of N_RTT_FRAMES frames; not asserted (noisy)."""
     tx, rx = bus_pair
     rtts_us: list[float] = []
