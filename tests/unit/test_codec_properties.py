@@ -584,7 +584,8 @@ def test_every_protected_message_has_an_example() -> None:
 def test_the_counter_step_decides_acceptance_at_every_edge(cls: type, last: int, max_delta: int, delta: int) -> None:
     """After a frame with counter ``last`` (the first after a reset, always accepted), a frame ``delta`` later
     (mod 16, through the wrap 15 -> 0) is accepted with ``delta - 1`` lost frames exactly when
-    ``1 <= delta <= max_delta_counter``; 0 is stale; beyond is a jump that makes the frame the new reference."""
+    ``1 <= delta <= max_delta_counter``; 0 is stale; beyond is a jump, and the frame right after the jumped one
+    resynchronises."""
     msg, spec = EXAMPLES[cls], codec.spec_of(cls)
     encoder, decoder = Encoder(), Decoder(max_delta_counter=max_delta)
 
@@ -603,12 +604,16 @@ def test_the_counter_step_decides_acceptance_at_every_edge(cls: type, last: int,
         assert result == Rejected(
             RejectReason.COUNTER_JUMP,
             spec.frame_id,
-            f"{spec.name}: counter jumped by {delta} (max {max_delta}); resynchronised",
+            f"{spec.name}: counter jumped by {delta} (max {max_delta}); the next frame after it resynchronises",
         )
         assert decoder.lost_frames == 0
-    # the reference moved to ``counter`` on an accepted frame and on a jump, stayed at ``last`` on a stale one
+    # the next frame is accepted: after ``counter`` when it was accepted or was the jump, after ``last`` when stale
     step = (counter + 1) % COUNTER_MODULO
-    assert decoder.decode(*frame(step)) == Accepted(msg, 0, spec.frame_id)
+    if delta > max_delta and step == last:  # a jump of 15: the frame after it carries the reference's own counter
+        repeated = f"{spec.name}: counter {step} repeated"
+        assert decoder.decode(*frame(step)) == Rejected(RejectReason.STALE_COUNTER, spec.frame_id, repeated)
+    else:
+        assert decoder.decode(*frame(step)) == Accepted(msg, 0, spec.frame_id)
     lost = decoder.lost_frames
     decoder.resync(cls)  # a reset: any counter is the new reference, nothing counted as lost
     assert decoder.decode(*frame((step + 7) % COUNTER_MODULO)) == Accepted(msg, 0, spec.frame_id)
