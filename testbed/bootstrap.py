@@ -240,10 +240,11 @@ def test(args: argparse.Namespace) -> int:
     phases["install_s"] = time.monotonic() - t0
     totals: dict[str, int] = {}
     systemd_argv = [sys.executable, "-m", "testbed.systemd_runner", "--timeout", str(args.systemd_timeout)]
-    # the systemd phase's one-vCPU VM, the longest phase, runs beside the checks and the host tests (measured on 2
-    # cores: 260 s beside the host tests, which took 282 s, against 246 s alone), never beside the vcan tests,
-    # whose real-time runs need the guest's CPU
-    beside = None if args.systemd_serial else Beside(systemd_argv)
+    # the systemd phase's one-vCPU TCG VM runs after the host tests by default: beside the checks and the 13 min of
+    # host tests on 2 cores its plant node never got to send within the ready step's 420 s (step ready: timeout,
+    # FAILSAFE (FEEDBACK_TIMEOUT)); --systemd-beside runs it beside them on a machine with CPUs to spare. Never
+    # beside the vcan tests, whose real-time runs need the guest's CPU.
+    beside = Beside(systemd_argv) if args.systemd_beside else None
     if beside is not None:
         say("the systemd phase runs beside the checks and the host tests (its output follows them)")
         phases["systemd_beside"] = 1.0
@@ -424,9 +425,9 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--vcan-timeout", type=float, default=2400, help="limit of the vcan run incl. VM boot [s]")
     t.add_argument("--systemd-timeout", type=float, default=1500, help="limit of the systemd phase's VM [s]")
     t.add_argument(
-        "--systemd-serial",
+        "--systemd-beside",
         action="store_true",
-        help="run the systemd phase after the host tests instead of beside them",
+        help="run the systemd phase beside the checks and the host tests instead of after them (more CPUs than 2)",
     )
     t.set_defaults(func=test)
     d = sub.add_parser("demo", help="install and run the HIL demo")
