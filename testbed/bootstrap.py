@@ -423,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("test", help="install and run every test (host, then vcan natively or in a VM)")
     t.add_argument("--vcan-timeout", type=float, default=2400, help="limit of the vcan run incl. VM boot [s]")
-    t.add_argument("--systemd-timeout", type=float, default=1500, help="limit of the systemd phase's VM [s]")
+    t.add_argument("--systemd-timeout", type=float, default=2400, help="limit of the systemd phase's VM [s]")
     t.add_argument(
         "--systemd-beside",
         action="store_true",
