@@ -117,6 +117,14 @@ def tally(line: str) -> dict[str, int] | None:
 #: the vcan runner's line saying where vcan0 came from: a guest (its kind, boot time and real-time rate) or native
 GUEST_BOOTED = re.compile(r"\[vcan_runner\] (\w+) guest booted in ([\d.]+) s, real time at ([\d.]+) Hz")
 NATIVE_VCAN = re.compile(r"\[vcan_runner\] vcan0 is native, real time at ([\d.]+) Hz")
+#: the systemd runner's line saying which guest ran the steps, at which rate
+SYSTEMD_GUEST = re.compile(r"\[systemd\] unit .*; guest (\w+) at ([\d.]+) Hz")
+
+
+def systemd_guest_seen(line: str, seen: dict) -> None:
+    """``seen`` gets the systemd phase's guest (``systemd_guest``: uml or qemu) and rate (``systemd_hz``)."""
+    if found := SYSTEMD_GUEST.search(line):
+        seen["systemd_guest"], seen["systemd_hz"] = found.group(1), float(found.group(2))
 
 
 def run_pytest(argv: list[str], seen: dict | None = None) -> tuple[int, dict[str, int]]:
@@ -138,6 +146,8 @@ def run_pytest(argv: list[str], seen: dict | None = None) -> tuple[int, dict[str
             )
         elif seen is not None and (native := NATIVE_VCAN.search(line)):
             seen["guest"], seen["realtime_hz"] = "native", float(native.group(1))
+        elif seen is not None:
+            systemd_guest_seen(line, seen)
     return proc.wait(), counts
 
 
@@ -157,7 +167,7 @@ class Beside:
         self.proc.wait()
         self.elapsed_s = time.monotonic() - self.t0
 
-    def collect(self) -> tuple[int, dict[str, int], float]:
+    def collect(self, seen: dict | None = None) -> tuple[int, dict[str, int], float]:
         self.waiter.join()
         self.log.seek(0)
         counts: dict[str, int] = {}
@@ -166,6 +176,8 @@ class Beside:
             sys.stdout.write(line)
             if (found := tally(line)) is not None:
                 counts = found
+            if seen is not None:
+                systemd_guest_seen(line, seen)
         sys.stdout.flush()
         self.log.close()
         return self.proc.returncode, counts, self.elapsed_s
@@ -240,10 +252,10 @@ def test(args: argparse.Namespace) -> int:
     phases["install_s"] = time.monotonic() - t0
     totals: dict[str, int] = {}
     systemd_argv = [sys.executable, "-m", "testbed.systemd_runner", "--timeout", str(args.systemd_timeout)]
-    # the systemd phase's one-vCPU TCG VM runs after the host tests by default: beside the checks and the 13 min of
-    # host tests on 2 cores its plant node never got to send within the ready step's 420 s (step ready: timeout,
-    # FAILSAFE (FEEDBACK_TIMEOUT)); --systemd-beside runs it beside them on a machine with CPUs to spare. Never
-    # beside the vcan tests, whose real-time runs need the guest's CPU.
+    # the systemd phase's one-CPU guest (UML; a TCG VM where UML does not boot) runs real time at 100 Hz (50 Hz under
+    # TCG): after the host tests by default, because beside them on 2 cores the TCG guest's plant node never got to
+    # send within the ready step's 420 s; --systemd-beside runs it beside them on a machine with CPUs to spare.
+    # Never beside the vcan tests, whose real-time runs need the guest's CPU.
     beside = Beside(systemd_argv) if args.systemd_beside else None
     if beside is not None:
         say("the systemd phase runs beside the checks and the host tests (its output follows them)")
@@ -271,10 +283,10 @@ def test(args: argparse.Namespace) -> int:
     for k, v in host.items():
         totals[k] = totals.get(k, 0) + v
     if beside is not None:
-        systemd_code, systemd, phases["systemd_s"] = beside.collect()
+        systemd_code, systemd, phases["systemd_s"] = beside.collect(phases)
     else:
         t0 = time.monotonic()
-        systemd_code, systemd = run_pytest(systemd_argv)
+        systemd_code, systemd = run_pytest(systemd_argv, phases)
         phases["systemd_s"] = time.monotonic() - t0
     for k, v in systemd.items():
         totals[k] = totals.get(k, 0) + v
@@ -318,9 +330,9 @@ def test(args: argparse.Namespace) -> int:
 
 
 def phase_line(phases: dict) -> str:
-    """``phases: install 12 s, host tests 80 s, systemd 400 s, uml guest boot 2 s, vcan tests 150 s at 100 Hz real
-    time`` (systemd: the whole systemd phase, its VM included; the guest boot is the vcan phase's, part of it when a
-    guest runs it; natively there is none)."""
+    """``phases: install 12 s, host tests 80 s, systemd 110 s (uml, 100 Hz), uml guest boot 2 s, vcan tests 150 s
+    at 100 Hz real time`` (systemd: the whole systemd phase, its guest included, and that guest's kind and rate; the
+    guest boot is the vcan phase's, part of it when a guest runs it; natively there is none)."""
     boot = phases.get("vm_boot_s")
     vcan = phases.get("vcan_phase_s", 0.0) - (boot or 0.0)
     parts = [f"install {phases.get('install_s', 0):.0f} s"]
@@ -328,10 +340,10 @@ def phase_line(phases: dict) -> str:
         parts.append(f"ruff and docs {phases['checks_s']:.0f} s")
     parts.append(f"host tests {phases.get('host_tests_s', 0):.0f} s")
     if "systemd_s" in phases:
-        parts.append(
-            f"systemd {phases['systemd_s']:.0f} s"
-            + (" (beside the checks and the host tests)" if phases.get("systemd_beside") else "")
-        )
+        where = [f"{phases['systemd_guest']}, {phases['systemd_hz']:g} Hz"] if "systemd_guest" in phases else []
+        if phases.get("systemd_beside"):
+            where.append("beside the checks and the host tests")
+        parts.append(f"systemd {phases['systemd_s']:.0f} s" + (f" ({'; '.join(where)})" if where else ""))
     guest = phases.get("guest", "?")
     parts += [f"{guest} guest boot {boot:.0f} s"] if boot is not None else [f"guest boot - (vcan0 {guest})"]
     rate = phases.get("realtime_hz")

@@ -132,11 +132,11 @@ def install_file(step: dict, src: Path, dest: str, mode: str = "0644") -> None:
     Steps.cmd(step, ["install", "-D", "-m", mode, str(src), dest])
 
 
-def prepare_filesystem(venv_tag: str) -> dict:
+def prepare_filesystem(venv_mount: list[str]) -> dict:
     """Make the README's paths writable in the guest, without touching the host: /etc becomes an overlay (its
-    changes in a tmpfs), /opt a tmpfs holding the venv the host made at /opt/duav: its own read-only 9p export
-    (``venv_tag``), cached in the guest's memory (nothing changes it during the run; copying its 4400 files into a
-    tmpfs would take minutes under TCG)."""
+    changes in a tmpfs), /opt a tmpfs holding the venv the host made at /opt/duav, mounted read-only by
+    ``venv_mount`` (qemu: its own 9p export, cached in the guest's memory; UML: the host's copy through hostfs),
+    never copied (its 4400 files would take minutes under TCG)."""
     WORK.mkdir(parents=True, exist_ok=True)
     machine_id = Path("/etc/machine-id").read_text()  # the running system's (systemd may have mounted it)
     for sub in ("etc-upper", "etc-work"):
@@ -146,7 +146,7 @@ def prepare_filesystem(venv_tag: str) -> dict:
         ["mount", "-t", "overlay", "overlay", "-o", overlay, "/etc"],
         ["mount", "-t", "tmpfs", "-o", "mode=0755", "tmpfs", "/opt"],
         ["mkdir", "/opt/duav"],
-        ["mount", "-t", "9p", "-o", "trans=virtio,version=9p2000.L,msize=262144,cache=loose,ro", venv_tag, "/opt/duav"],
+        venv_mount,
     ]
     records = [run(argv) for argv in commands]
     for record in records:
@@ -168,7 +168,7 @@ def main(argv: list[str]) -> int:
     steps = Steps(results)
     children: list[subprocess.Popen] = []
     try:
-        (results / "filesystem.json").write_text(json.dumps(prepare_filesystem(spec["venv_tag"])))
+        (results / "filesystem.json").write_text(json.dumps(prepare_filesystem(spec["venv_mount"])))
         run_steps(share, spec, steps, children)
     finally:
         for proc in reversed(children):  # the plant, then candump: SIGTERM lets candump flush its capture
@@ -209,7 +209,8 @@ def run_steps(share: Path, spec: dict, steps: Steps, children: list[subprocess.P
     # -- the unit, the test's drop-in, enabled while can0 does not exist yet (and systemd-networkd, not started)
     step = steps.begin("enable")
     install_file(step, files / UNIT, f"/etc/systemd/system/{UNIT}")
-    install_file(step, files / "emulator.conf", f"/etc/systemd/system/{UNIT}.d/50-emulator.conf")
+    if (files / "emulator.conf").exists():  # the qemu guest's allowances; the UML guest runs the unit as shipped
+        install_file(step, files / "emulator.conf", f"/etc/systemd/system/{UNIT}.d/50-emulator.conf")
     Steps.cmd(step, ["systemctl", "enable", UNIT, "systemd-networkd.service"])  # one reload: slow under TCG
     Steps.cmd(step, ["systemctl", "is-enabled", UNIT])
     Steps.cmd(step, ["systemd-analyze", "security", "--no-pager", UNIT])

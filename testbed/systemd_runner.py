@@ -1,9 +1,12 @@
-"""The deploy proven under a real systemd: the shipped unit run as PID 1's service in a virtme-ng guest (issue 19).
+"""The deploy proven under a real systemd: the shipped unit run as PID 1's service in a guest (issues 19, 29).
 
-``python3 -m testbed.systemd_runner [--unit FILE]`` boots this machine's own systemd as PID 1 (``vng --systemd``,
-the Debian kernel under qemu TCG, the host's root file system read-only over 9p), installs the controller as the
-README tells a user, runs it as ``deploy/duav-controller.service`` (or FILE) on a vcan can0 beside a plant node,
-and judges each step from systemd's own state (``systemctl show``, the journal) and from a capture of can0:
+``python3 -m testbed.systemd_runner [--unit FILE] [--guest auto|uml|qemu]`` boots this machine's own systemd as
+PID 1 of a guest whose root file system is the host's, read-only: **User-mode Linux** (``uml``: Debian's
+``linux.uml``, hostfs, the guest's code at native speed, about 2 min for the phase) or, where that does not boot,
+the Debian kernel under qemu TCG (``qemu``: ``vng --systemd``, 9p, 20-150x slower, about 20 min). It installs the
+controller as the README tells a user, runs it as ``deploy/duav-controller.service`` (or FILE) on a vcan can0 beside
+a plant node, and judges each step from systemd's own state (``systemctl show``, the journal) and from a capture of
+can0:
 
 ========================  =================================================================================
 ``install``               the venv at /opt/duav made from the system Python (not under a home directory),
@@ -11,7 +14,7 @@ and judges each step from systemd's own state (``systemctl show``, the journal) 
 ``enable``                the unit and the test's drop-in in /etc/systemd/system, enabled; not started (no can0)
 ``starts-on-can0``        networkd makes can0 (a test-only ``.netdev`` beside ``deploy/80-can0.network``) and
                           the unit starts by itself: nobody runs ``systemctl start``
-``ready``                 READY=1: active/running, StatusText ``TRACKING, law tde-ismc-smooth, 50 Hz``, no restart
+``ready``                 READY=1: active/running, StatusText ``TRACKING, law tde-ismc-smooth, <rate> Hz``, no restart
 ``watchdog``              ``kill -STOP`` of MainPID: the watchdog kills it (SIGABRT, Python's traceback in the
                           journal), systemd restarts it, and it tracks again
 ``kill``                  ``kill -KILL`` of MainPID: restarted, tracking again
@@ -21,7 +24,13 @@ and judges each step from systemd's own state (``systemctl show``, the journal) 
                           in the journal
 ========================  =================================================================================
 
-How the guest is driven (the pitfalls of ``vng --systemd`` here: ``--exec`` is never run, none of virtme's
+How the UML guest is driven: ``linux.uml ... rootfstype=hostfs rootflags=/ ro init=init.sh``; the init script
+loads the CAN modules and overlayfs (``insmod``, in order) and ``exec``s systemd with ``SYSTEMD_GENERATOR_PATH`` in
+its environment; the generator below mounts the phase's directory through hostfs (read-write) instead of 9p, and
+the venv is the host's copy (hostfs, read-only). Everything else, the steps and the judges, is the same for both
+guests.
+
+How the qemu guest is driven (the pitfalls of ``vng --systemd`` here: ``--exec`` is never run, none of virtme's
 mounts exist, systemd takes the guest for a container because of the host's ``/.dockerenv`` and so ignores the
 kernel command line): the kernel passes ``SYSTEMD_GENERATOR_PATH=...`` (an unknown ``NAME=value`` parameter) to
 init's environment, and systemd runs the phase's own generator, alone, from the host's file system (the host's
@@ -37,11 +46,12 @@ then copied into the phase's directory. Nothing stays on the host: the phase's d
 ``~/.cache/duav-systemd``, visible to the guest's PID 1 where /tmp is not; virtme-ng's own per-run directory goes
 into it too) is removed, the evidence is copied to ``out/systemd/``.
 
-Emulator allowances come from the test's drop-in (``EMULATOR_DROPIN``), never from the unit under test; the rate
-(50 Hz, the highest the TCG guest sustains) and the feedback timeout (5 periods) from the test's config.
+The UML guest runs the unit exactly as shipped. Under qemu TCG the emulator's allowances come from the test's
+drop-in (``EMULATOR_DROPIN``), never from the unit under test. The rate (``GUEST_RATE_HZ``: 100 Hz in UML, 50 Hz
+under TCG, the highest each sustains) and the feedback timeout (5 periods) come from the test's config.
 
 Exit status: 0 when every step passed, 1 when one failed, 125 when the runner itself failed (no tooling, the
-wheel or the venv could not be built, the VM did not boot). The last line is ``N passed, N failed in T s``.
+wheel or the venv could not be built, no guest booted). The last line is ``N passed, N failed in T s``.
 Standard library only.
 """
 
@@ -62,7 +72,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from testbed import systemd_guest as guest
-from testbed.vcan_runner import RUNNER_FAILURE, RunnerError, _kill_group, ensure_vm_tooling
+from testbed.vcan_runner import (
+    RUNNER_FAILURE,
+    UML_MODULES,
+    RunnerError,
+    _kill_group,
+    ensure_uml_tooling,
+    ensure_vm_tooling,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
@@ -83,10 +100,27 @@ SYSTEM_PYTHON = "/usr/bin/python3"
 VM_CPUS = 1
 VM_MEMORY = "2G"
 STEPS = ("install", "enable", "starts-on-can0", "ready", "watchdog", "kill", "stop", "broken-config")
-RATE_HZ = 50
+#: the guests the phase boots, in the order ``--guest auto`` tries them
+GUESTS = ("uml", "qemu")
+#: the rate of the test's config and of the plant [Hz]: the highest each guest sustains cleanly in real time
+#: (the vcan phase's, ``testbed.vcan_runner.REALTIME_RATE_HZ``)
+GUEST_RATE_HZ = {"uml": 100, "qemu": 50}
+#: the qemu guest's rate, the default of the helpers below
+RATE_HZ = GUEST_RATE_HZ["qemu"]
 LAW = "tde-ismc-smooth"
-#: the feedback timeout of the test's config: five periods at RATE_HZ (the rule of ``duav hil`` in real time)
-FEEDBACK_TIMEOUT_MS = 5000 / RATE_HZ
+#: the overlay module the UML guest loads beside the CAN modules (the guest's /etc is an overlay on hostfs)
+UML_OVERLAY_MODULE = "fs/overlayfs/overlay.ko"
+UML_MEMORY = "2G"
+#: PID 1 of the guest: this machine's own systemd
+SYSTEMD = Path("/lib/systemd/systemd")
+
+
+def feedback_timeout_ms(rate_hz: float) -> float:
+    """The feedback timeout of the test's config: five periods (the rule of ``duav hil`` in real time)."""
+    return 5000 / rate_hz
+
+
+FEEDBACK_TIMEOUT_MS = feedback_timeout_ms(RATE_HZ)
 BROKEN_CONFIG = "[controller]\nrate_hz = -5\n"
 BROKEN_CONFIG_ERROR = "duav controller: error: [controller] rate_hz = -5: allowed range is [1, 10000] Hz"
 START_LIMIT_BURST = guest.START_LIMIT_BURST
@@ -123,12 +157,12 @@ def say(text: str) -> None:
 # --------------------------------------------------------------------------- what the guest gets
 
 
-def guest_config(shipped: str) -> str:
+def guest_config(shipped: str, rate_hz: float = RATE_HZ) -> str:
     """The shipped ``controller.toml`` as the user edits it ("uncomment only what differs"): ``rate_hz`` at the
-    rate the TCG guest sustains, the feedback timeout at five periods of it."""
+    rate the guest sustains, the feedback timeout at five periods of it."""
     edits = {
-        "# rate_hz = 1000.0": f"rate_hz = {RATE_HZ:.1f}",
-        "# feedback_timeout_ms = 20.0": f"feedback_timeout_ms = {FEEDBACK_TIMEOUT_MS:.1f}",
+        "# rate_hz = 1000.0": f"rate_hz = {rate_hz:.1f}",
+        "# feedback_timeout_ms = 20.0": f"feedback_timeout_ms = {feedback_timeout_ms(rate_hz):.1f}",
     }
     for commented, line in edits.items():
         if shipped.count(f"\n{commented}\n") != 1:
@@ -137,11 +171,28 @@ def guest_config(shipped: str) -> str:
     return shipped
 
 
-def generator_script(scratch: Path) -> str:
+def share_mount(scratch: Path, kind: str) -> str:
+    """The ``[Mount]`` of the phase's share at GUEST_SHARE, read-write: qemu's ``-virtfs`` export (9p), or in the
+    UML guest the host's directory itself through hostfs (its root is the host's, read-only)."""
+    if kind == "uml":
+        return f"What=none\nWhere={GUEST_SHARE}\nType=hostfs\nOptions={scratch}\n"
+    return f"What={SHARE_TAG}\nWhere={GUEST_SHARE}\nType=9p\nOptions=trans=virtio,version=9p2000.L,msize=262144\n"
+
+
+def venv_mount(scratch: Path, kind: str) -> list[str]:
+    """The guest's mount of the venv at /opt/duav, read-only: qemu's second export, or the host's copy (hostfs)."""
+    if kind == "uml":
+        return ["mount", "-t", "hostfs", "-o", f"ro,{scratch / 'opt-duav'}", "none", "/opt/duav"]
+    options = "trans=virtio,version=9p2000.L,msize=262144,cache=loose,ro"
+    return ["mount", "-t", "9p", "-o", options, VENV_TAG, "/opt/duav"]
+
+
+def generator_script(scratch: Path, kind: str = "qemu") -> str:
     """The systemd generator the guest's PID 1 runs from the host's file system (``$SYSTEMD_GENERATOR_PATH``).
 
     It writes into the early directory (``$2``, above /etc/systemd/system): tmpfs mounts for /tmp and /var/tmp,
-    the phase's share at GUEST_SHARE, the test's unit and target, and ``default.target`` pointing to the target.
+    the phase's share at GUEST_SHARE (``share_mount``), the test's unit and target, and ``default.target``
+    pointing to the target.
     """
     share = GUEST_SHARE
     units = {
@@ -152,9 +203,7 @@ def generator_script(scratch: Path) -> str:
         "Before=local-fs.target\n[Mount]\nWhat=tmpfs\nWhere=/var/tmp\nType=tmpfs\n"
         "Options=mode=1777,nosuid,nodev\n",
         f"{share[1:].replace('/', '-')}.mount": f"[Unit]\nDescription=the systemd CI phase's share ({scratch})\n"
-        f"Before=local-fs.target\n[Mount]\nWhat={SHARE_TAG}\n"
-        f"Where={share}\nType=9p\n"
-        "Options=trans=virtio,version=9p2000.L,msize=262144\n",
+        f"Before=local-fs.target\n[Mount]\n{share_mount(scratch, kind)}",
         TEST_UNIT: "[Unit]\nDescription=duav systemd CI phase (testbed/systemd_guest.py)\n"
         f"RequiresMountsFor={share} /tmp /var/tmp\nAfter=systemd-udevd.service dbus.socket\n"
         "SuccessAction=poweroff-force\nFailureAction=poweroff-force\n"
@@ -228,26 +277,31 @@ def build_venv(scratch: Path, wheel: Path, python: str = SYSTEM_PYTHON) -> Path:
     return copy
 
 
-def stage_files(scratch: Path, unit: Path) -> None:
+def stage_files(scratch: Path, unit: Path, kind: str = "qemu") -> None:
     """What the guest installs and runs, beside the venv: the unit under test (as it is: the test's allowances are
-    a drop-in of their own), the network file, the test's .netdev and configs, the guest half, the generator."""
+    a drop-in of their own, for qemu TCG alone: the UML guest runs the shipped unit with nothing relaxed), the
+    network file, the test's .netdev and configs at the guest's rate, the guest half, the generator."""
     files = scratch / "files"
     for d in (files, scratch / "generator", scratch / "home"):
         d.mkdir(parents=True, exist_ok=True)
+    rate_hz = GUEST_RATE_HZ[kind]
     shutil.copyfile(unit, files / guest.UNIT)
-    (files / "emulator.conf").write_text(EMULATOR_DROPIN)
+    (files / "emulator.conf").unlink(missing_ok=True)
+    if kind == "qemu":
+        (files / "emulator.conf").write_text(EMULATOR_DROPIN)
     shutil.copyfile(DEPLOY / "80-can0.network", files / "80-can0.network")
     (files / "70-can0-test.netdev").write_text(TEST_NETDEV)
-    (files / "controller.toml").write_text(guest_config((DEPLOY / "controller.toml").read_text()))
+    (files / "controller.toml").write_text(guest_config((DEPLOY / "controller.toml").read_text(), rate_hz))
     (files / "broken.toml").write_text(BROKEN_CONFIG)
     shutil.copyfile(Path(guest.__file__), scratch / "guest.py")
-    (scratch / "spec.json").write_text(json.dumps({"plant": plant_argv(), "venv_tag": VENV_TAG}))
+    spec = {"guest": kind, "rate_hz": rate_hz, "plant": plant_argv(rate_hz), "venv_mount": venv_mount(scratch, kind)}
+    (scratch / "spec.json").write_text(json.dumps(spec))
     gen = scratch / "generator" / GENERATOR
-    gen.write_text(generator_script(scratch))
+    gen.write_text(generator_script(scratch, kind))
     gen.chmod(0o755)
 
 
-def plant_argv() -> list[str]:
+def plant_argv(rate_hz: float = RATE_HZ) -> list[str]:
     """The plant node on can0 in real time at the test's rate, run in the guest from the checkout's copy with this
     interpreter (it has the harness's scipy; the venv under test holds the controller alone)."""
     return [
@@ -260,7 +314,7 @@ def plant_argv() -> list[str]:
         "--channel",
         "can0",
         "--rate-hz",
-        str(RATE_HZ),
+        str(rate_hz),
         "--plant",
         "realistic",
         "--reference",
@@ -272,7 +326,7 @@ def plant_argv() -> list[str]:
     ]
 
 
-def prepare(scratch: Path, unit: Path, python: str = SYSTEM_PYTHON) -> None:
+def prepare(scratch: Path, unit: Path, python: str = SYSTEM_PYTHON, kind: str = "qemu") -> None:
     """Fill the phase's directory: the checkout's copy and its wheel, the venv, the files to install, the guest."""
     t0 = time.monotonic()
     src, dist = scratch / "src", scratch / "dist"
@@ -288,7 +342,7 @@ def prepare(scratch: Path, unit: Path, python: str = SYSTEM_PYTHON) -> None:
         [sys.executable, "-m", "compileall", "-q", str(src / "firmware_py"), str(src / "hil"), str(src / "duav.py")],
         "byte-compiling the plant's copy",
     )
-    stage_files(scratch, unit)
+    stage_files(scratch, unit, kind)
     say(f"prepared {scratch} in {time.monotonic() - t0:.0f} s (wheel {wheel.name}, venv from {python})")
 
 
@@ -314,6 +368,56 @@ def vng_argv(vng: Path, kernel: Path, scratch: Path) -> list[str]:
     ]
 
 
+def uml_init_script(scratch: Path, modules: list[Path]) -> str:
+    """PID 1 of the UML guest until systemd takes over: load the CAN modules (in order) and overlayfs, then
+    ``exec`` this machine's systemd with the phase's generator in its environment. systemd takes the guest for a
+    container (the host's ``/.dockerenv`` is on its hostfs root) and so ignores the kernel command line; the
+    environment is how the qemu guest passes the generator too."""
+    lines = [
+        "#!/bin/sh",
+        "export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
+        "mount -t proc proc /proc",
+        *(f"insmod {m} || echo 'duav-ci: insmod {m} failed'" for m in modules),
+        "umount /proc",  # systemd mounts its own API file systems
+        f"exec env SYSTEMD_GENERATOR_PATH={scratch / 'generator'} {SYSTEMD}",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def uml_argv(kernel: Path, scratch: Path) -> list[str]:
+    """``linux.uml`` on the host's root file system through hostfs, **read-only** (the guest's writable places
+    are tmpfs mounts and the phase's share), the console on its stdout, ``scratch/init.sh`` as PID 1."""
+    return [
+        str(kernel),
+        f"mem={UML_MEMORY}",
+        "rootfstype=hostfs",
+        "rootflags=/",
+        "ro",
+        "loglevel=3",
+        f"uml_dir={scratch}",
+        "umid=duav-systemd",
+        "con=null",
+        "con0=null,fd:1",
+        "ssl=null",
+        f"init={scratch / 'init.sh'}",
+    ]
+
+
+def guest_argv(kind: str, scratch: Path) -> list[str]:
+    """The command that boots the phase's guest of ``kind`` (its tooling installed if missing)."""
+    if kind == "uml":
+        tools = ensure_uml_tooling()
+        if not SYSTEMD.exists():
+            raise RunnerError(f"no {SYSTEMD}: apt-get install systemd")
+        kernel_dir = tools.modules[0].parents[len(Path(UML_MODULES[0]).parts) - 1]
+        init = scratch / "init.sh"
+        init.write_text(uml_init_script(scratch, [*tools.modules, kernel_dir / UML_OVERLAY_MODULE]))
+        init.chmod(0o755)
+        return uml_argv(tools.kernel, scratch)
+    tools = ensure_vm_tooling()
+    return vng_argv(tools.vng, tools.kernel, scratch)
+
+
 @dataclass
 class Boot:
     rc: int | None
@@ -321,10 +425,16 @@ class Boot:
     total_s: float
 
 
-def boot(argv: list[str], scratch: Path, timeout_s: float) -> Boot:
-    """Run the VM until it powers itself off; the console goes to ``console.log``, the guest's progress lines to
+BOOTING = {
+    "uml": "booting systemd as PID 1 in User-mode Linux (about 20 s to the test's unit)",
+    "qemu": "booting systemd as PID 1 in the VM (vng --systemd, TCG: about 30 s to the test's unit)",
+}
+
+
+def boot(argv: list[str], scratch: Path, timeout_s: float, kind: str = "qemu") -> Boot:
+    """Run the guest until it powers itself off; the console goes to ``console.log``, the guest's progress lines to
     stderr as they come. ``boot_s``: until the guest half said it was up."""
-    say("booting systemd as PID 1 in the VM (vng --systemd, TCG: about 30 s to the test's unit)")
+    say(BOOTING[kind])
     t0 = time.monotonic()
     up: list[float] = []
     env = {**os.environ, "HOME": str(scratch / "home")}  # virtme-ng's per-run directory goes there, not to ~
@@ -454,20 +564,25 @@ def _state(p: dict[str, str] | None) -> str:
     return text
 
 
-def _is_tracking(p: dict[str, str] | None) -> bool:
-    return bool(p) and guest.tracking(p) and bool(STATUS.match(p.get("StatusText", "")))
+def _is_tracking(p: dict[str, str] | None, rate_hz: float = RATE_HZ) -> bool:
+    return bool(p) and guest.tracking(p) and bool(status_pattern(rate_hz).match(p.get("StatusText", "")))
 
 
 #: systemd 252 names the unit and its description: "Starting duav-controller.service - duav yaw controller ..."
 STARTING = rf"^Starting ({re.escape(guest.UNIT)} - )?duav yaw controller"
 STARTED = rf"^Started ({re.escape(guest.UNIT)} - )?duav yaw controller"
-STATUS = re.compile(rf"^TRACKING( \([A-Z_|]+\))?, law {re.escape(LAW)}, {RATE_HZ:g} Hz$")
+
+
+def status_pattern(rate_hz: float) -> re.Pattern[str]:
+    """The unit's StatusText while it tracks at the test's rate."""
+    return re.compile(rf"^TRACKING( \([A-Z_|]+\))?, law {re.escape(LAW)}, {rate_hz:g} Hz$")
 
 
 class Evidence:
     """What the guest recorded (``results/``), and the capture decoded."""
 
-    def __init__(self, results: Path, frames: list[Frame] | None = None) -> None:
+    def __init__(self, results: Path, frames: list[Frame] | None = None, rate_hz: float = RATE_HZ) -> None:
+        self.rate_hz = rate_hz
         path = results / "steps.json"
         self.steps: dict[str, dict] = {s["name"]: s for s in json.loads(path.read_text())} if path.exists() else {}
         self.journal = read_journal(results / "journal-unit.json")
@@ -513,8 +628,8 @@ def judge_install(ev: Evidence, step: dict) -> tuple[bool, str]:
         problems.append(f"/opt/duav/bin/python3 is {python}, not the system Python")
     if check["rc"] != 0:
         problems.append(f"--check-install --check-config exit {check['rc']}: {check['out'][-400:]}")
-    elif f"rate_hz = {float(RATE_HZ)!r} Hz" not in check["out"]:
-        problems.append(f"--check-config does not show the test's rate_hz = {RATE_HZ}: {check['out'][-300:]}")
+    elif f"rate_hz = {float(ev.rate_hz)!r} Hz" not in check["out"]:
+        problems.append(f"--check-config does not show the test's rate_hz = {ev.rate_hz}: {check['out'][-300:]}")
     return not problems, "; ".join(problems) or f"venv python -> {python}; --check-install --check-config exit 0"
 
 
@@ -550,7 +665,7 @@ def judge_ready(ev: Evidence, step: dict) -> tuple[bool, str]:
     after = step["snapshots"].get("after")
     messages = ev.messages(step)
     problems = []
-    if not _is_tracking(after):
+    if not _is_tracking(after, ev.rate_hz):
         problems.append(f"not READY and TRACKING: {_state(after)}; journal: {ev.said(step)}")
     elif after.get("NRestarts") != "0":
         problems.append(
@@ -574,7 +689,7 @@ def _judge_restart(ev: Evidence, step: dict, expected: list[tuple[str, str]]) ->
         for what, pattern in expected
         if not _find(messages, pattern.format(pid=before.get("MainPID")))
     ]
-    if after is None or not _is_tracking(after):
+    if after is None or not _is_tracking(after, ev.rate_hz):
         problems.append(f"not tracking again after the restart: {_state(after)}")
     elif int(after.get("NRestarts", -1)) != int(before.get("NRestarts", 0)) + 1:
         problems.append(f"NRestarts {before.get('NRestarts')} -> {after.get('NRestarts')}, not one restart")
@@ -677,38 +792,71 @@ def judge(ev: Evidence, why_missing: str = "the guest did not get there") -> lis
 # --------------------------------------------------------------------------- the phase
 
 
+def guest_order(requested: str) -> list[str]:
+    """The guests to try: ``auto`` is User-mode Linux where it can be had (apt installs it), qemu where it does not
+    boot; ``uml`` or ``qemu`` that one alone."""
+    if requested != "auto":
+        return [requested]
+    return list(GUESTS)
+
+
 def run_phase(
-    unit: Path, timeout_s: float, out: Path, keep: bool = False, python: str = SYSTEM_PYTHON
+    unit: Path,
+    timeout_s: float,
+    out: Path,
+    keep: bool = False,
+    python: str = SYSTEM_PYTHON,
+    requested: str = "auto",
 ) -> tuple[list[Verdict], dict]:
-    """Prepare, boot, judge; the verdicts and the figures (prepare_s, boot_s, vm_s)."""
-    figures: dict[str, float] = {}
-    tools = ensure_vm_tooling()
+    """Prepare, boot, judge; the verdicts and the figures (prepare_s, boot_s, vm_s, and ``guest``: the kind that
+    ran the steps). Under ``auto`` a UML guest that cannot be had or never reaches the test falls back to qemu."""
+    figures: dict = {}
     SCRATCH_ROOT.mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix="run-", dir=SCRATCH_ROOT))
     try:
         scratch.chmod(0o755)
         t0 = time.monotonic()
-        prepare(scratch, unit, python)
+        order = guest_order(requested)
+        prepare(scratch, unit, python, order[0])
         figures["prepare_s"] = time.monotonic() - t0
-        result = boot(vng_argv(tools.vng, tools.kernel, scratch), scratch, timeout_s)
+        results = scratch / "results"
+        for n, kind in enumerate(order):
+            last = n == len(order) - 1
+            if n:
+                shutil.rmtree(results, ignore_errors=True)
+                stage_files(scratch, unit, kind)
+            try:
+                argv = guest_argv(kind, scratch)
+            except RunnerError as exc:
+                if last:
+                    raise
+                say(f"no {kind} guest ({exc}): the {order[n + 1]} guest instead")
+                continue
+            result = boot(argv, scratch, timeout_s, kind)
+            if result.boot_s is None and not last:
+                say(f"the {kind} guest never reached the test (rc {result.rc}): the {order[n + 1]} guest instead")
+                shutil.copyfile(scratch / "console.log", scratch / f"console-{kind}.log")
+                continue
+            break
+        figures["guest"] = kind
         figures["vm_s"] = result.total_s
         if result.boot_s is not None:
             figures["boot_s"] = result.boot_s
-        results = scratch / "results"
         if out.exists():
             shutil.rmtree(out)
         out.mkdir(parents=True)
-        for f in [scratch / "console.log", *(results.iterdir() if results.is_dir() else [])]:
+        consoles = sorted(scratch.glob("console*.log"))
+        for f in [*consoles, *(results.iterdir() if results.is_dir() else [])]:
             if f.is_file():
                 shutil.copyfile(f, out / f.name)
         why = (
-            "the VM never started the test (see console.log)"
+            "the guest never started the test (see console.log)"
             if result.boot_s is None
             else "the guest stopped before this step (see console.log)"
             if (results / "done").exists() is False
             else "the guest did not get there"
         )
-        verdicts = judge(Evidence(out), why)
+        verdicts = judge(Evidence(out, rate_hz=GUEST_RATE_HZ[kind]), why)
     finally:
         if keep:
             say(f"kept {scratch}")
@@ -726,7 +874,15 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--unit", type=Path, default=UNIT_FILE, help=f"the unit under test (default: {UNIT_FILE})")
-    parser.add_argument("--timeout", type=float, default=1500.0, help="limit of the VM run [s] (default 1500)")
+    parser.add_argument(
+        "--guest",
+        choices=("auto", *GUESTS),
+        default="auto",
+        help="the guest whose PID 1 is systemd: uml (User-mode Linux, native speed, the shipped unit with no "
+        f"allowance, {GUEST_RATE_HZ['uml']} Hz), qemu (virtme-ng under TCG, the emulator drop-in, "
+        f"{GUEST_RATE_HZ['qemu']} Hz), auto: uml, qemu where it does not boot (default)",
+    )
+    parser.add_argument("--timeout", type=float, default=2400.0, help="limit of the guest's run [s] (default 2400)")
     parser.add_argument("--out", type=Path, default=OUT, help=f"where the evidence goes (default {OUT})")
     parser.add_argument("--keep", action="store_true", help="keep the phase's directory (debugging)")
     parser.add_argument(
@@ -743,7 +899,7 @@ def main(argv: list[str] | None = None) -> int:
         return RUNNER_FAILURE
     try:
         verdicts, figures = run_phase(
-            args.unit.resolve(), args.timeout, args.out.resolve(), args.keep, args.venv_python
+            args.unit.resolve(), args.timeout, args.out.resolve(), args.keep, args.venv_python, args.guest
         )
     except RunnerError as exc:
         say(f"error: {exc}")
@@ -753,9 +909,10 @@ def main(argv: list[str] | None = None) -> int:
     passed = sum(v.ok for v in verdicts)
     boot_s = figures.get("boot_s")
     print(
-        f"[systemd] unit {args.unit}; prepare {figures.get('prepare_s', 0):.0f} s, VM boot to the test "
-        f"{'-' if boot_s is None else f'{boot_s:.0f}'} s, VM total {figures.get('vm_s', 0):.0f} s; "
-        f"evidence in {args.out}"
+        f"[systemd] unit {args.unit}; guest {figures.get('guest', '-')} at "
+        f"{GUEST_RATE_HZ.get(figures.get('guest', ''), '-')} Hz; prepare {figures.get('prepare_s', 0):.0f} s, "
+        f"boot to the test {'-' if boot_s is None else f'{boot_s:.0f}'} s, guest total "
+        f"{figures.get('vm_s', 0):.0f} s; evidence in {args.out}"
     )
     print(f"{passed} passed, {len(verdicts) - passed} failed in {time.monotonic() - t0:.1f}s", flush=True)
     return 0 if passed == len(verdicts) else 1

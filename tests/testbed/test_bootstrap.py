@@ -88,6 +88,9 @@ def test_phase_line() -> None:
     assert "systemd 401 s (beside the checks and the host tests), qemu guest boot" in phase_line(
         {**with_systemd, "systemd_beside": 1.0}
     )
+    assert "host tests 123 s, systemd 111 s (uml, 100 Hz), qemu guest boot" in phase_line(
+        {**with_systemd, "systemd_s": 111.2, "systemd_guest": "uml", "systemd_hz": 100.0}
+    )
 
 
 @pytest.mark.parametrize(
@@ -100,6 +103,11 @@ def test_phase_line() -> None:
         (
             "[vcan_runner] vcan0 is native, real time at 1000 Hz; running in /w",
             {"guest": "native", "realtime_hz": 1000.0},
+        ),
+        (
+            "[systemd] unit /w/deploy/duav-controller.service; guest uml at 100 Hz; prepare 21 s, boot to the test "
+            "20 s, guest total 90 s; evidence in /w/out/systemd",
+            {"systemd_guest": "uml", "systemd_hz": 100.0},
         ),
     ],
 )
@@ -120,6 +128,7 @@ def test_a_command_beside_the_host_tests_is_counted_and_timed(capsys: pytest.Cap
             sys.executable,
             "-c",
             "import time; print('[systemd] PASSED x: y'); time.sleep(0.3); "
+            "print('[systemd] unit u; guest qemu at 50 Hz; prepare 1 s'); "
             "print('7 passed, 1 failed in 0.3s'); raise SystemExit(1)",
         ]
     )
@@ -127,8 +136,10 @@ def test_a_command_beside_the_host_tests_is_counted_and_timed(capsys: pytest.Cap
     beside.waiter.join()  # it has ended ...
     time.sleep(0.2)  # ... and is collected later: the time stays its own run's
     waited = time.monotonic() - beside.t0
-    code, counts, elapsed = beside.collect()
+    seen: dict = {}
+    code, counts, elapsed = beside.collect(seen)
     assert (code, counts) == (1, {"passed": 7, "failed": 1})
+    assert seen == {"systemd_guest": "qemu", "systemd_hz": 50.0}
     assert 0 < elapsed < waited and "[systemd] PASSED x: y" in capsys.readouterr().out
 
 

@@ -72,12 +72,14 @@ def test_the_unit_under_test_is_staged_unchanged(tmp_path: Path) -> None:
     assert (tmp_path / "scratch" / "generator" / sr.GENERATOR).stat().st_mode & 0o111
 
 
-def test_the_generator_writes_units_systemd_accepts(tmp_path: Path) -> None:
+@pytest.mark.parametrize("kind", sr.GUESTS)
+def test_the_generator_writes_units_systemd_accepts(tmp_path: Path, kind: str) -> None:
     """Run the generator as systemd would (normal, early, late directories) and verify what it wrote."""
     if shutil.which("systemd-analyze") is None:
         pytest.fail("systemd-analyze is missing (Debian package systemd)", pytrace=False)
     gen = tmp_path / "gen"
-    gen.write_text(sr.generator_script(Path("/root/.cache/duav-systemd/run-x")))
+    scratch = Path("/root/.cache/duav-systemd/run-x")
+    gen.write_text(sr.generator_script(scratch, kind))
     dirs = [tmp_path / d for d in ("normal", "early", "late")]
     for d in dirs:
         d.mkdir()
@@ -95,7 +97,11 @@ def test_the_generator_writes_units_systemd_accepts(tmp_path: Path) -> None:
     service = (early / sr.TEST_UNIT).read_text()
     assert f"ExecStart={sr.SYSTEM_PYTHON} -u {sr.GUEST_SHARE}/guest.py {sr.GUEST_SHARE}" in service
     assert "SuccessAction=poweroff-force" in service and "FailureAction=poweroff-force" in service
-    assert f"What={sr.SHARE_TAG}" in (early / names[2]).read_text()
+    share = (early / names[2]).read_text()
+    if kind == "qemu":
+        assert f"What={sr.SHARE_TAG}" in share and "Type=9p" in share
+    else:  # the host's directory itself, read-write, through hostfs (the guest's root is read-only)
+        assert "What=none" in share and "Type=hostfs" in share and f"Options={scratch}\n" in share
     units = [str(early / n) for n in (*names, sr.TEST_UNIT, sr.TEST_TARGET)]
     verify = subprocess.run(
         ["systemd-analyze", "verify", "--man=no", "--recursive-errors=no", *units],
@@ -124,6 +130,47 @@ def test_the_vm_shares_the_phase_directory_and_passes_the_generator_path(tmp_pat
     for bad in ("a b", "a,b", "a:b"):
         with pytest.raises(sr.RunnerError, match="blanks, commas or colons"):
             sr.vng_argv(Path("/x/vng"), Path("/k"), tmp_path / bad)
+
+
+def test_the_uml_guest_boots_the_hosts_root_read_only_with_systemd_as_pid1(tmp_path: Path) -> None:
+    argv = sr.uml_argv(Path("/usr/bin/linux.uml"), tmp_path)
+    assert argv[0] == "/usr/bin/linux.uml"
+    assert {"rootfstype=hostfs", "rootflags=/", "ro"} <= set(argv) and "rw" not in argv
+    assert f"init={tmp_path}/init.sh" in argv and f"uml_dir={tmp_path}" in argv
+    modules = [Path(f"/m/kernel/{m}") for m in (*sr.UML_MODULES, sr.UML_OVERLAY_MODULE)]
+    script = sr.uml_init_script(tmp_path, modules).splitlines()
+    loads = [line.split()[1] for line in script if line.startswith("insmod ")]
+    assert loads == [str(m) for m in modules]  # in order: vcan needs can-dev's symbols
+    # systemd ignores the kernel command line here (it takes the guest for a container): the environment it is
+    assert script[-1] == f"exec env SYSTEMD_GENERATOR_PATH={tmp_path}/generator {sr.SYSTEMD}"
+
+
+@pytest.mark.parametrize("kind", sr.GUESTS)
+def test_each_guest_gets_its_rate_and_only_qemu_the_emulator_dropin(tmp_path: Path, kind: str) -> None:
+    """The UML guest runs the shipped unit with nothing relaxed, at the rate it sustains; qemu TCG needs the
+    start-up allowances and half the rate."""
+    scratch = tmp_path / "scratch"
+    sr.stage_files(scratch, ROOT / "deploy" / guest.UNIT, kind)
+    files = scratch / "files"
+    assert (files / "emulator.conf").exists() == (kind == "qemu")
+    rate = sr.GUEST_RATE_HZ[kind]
+    assert config.load_toml(files / "controller.toml") == {
+        "rate_hz": float(rate),
+        "feedback_timeout_ms": 5000 / rate,
+    }
+    spec = json.loads((scratch / "spec.json").read_text())
+    assert spec["guest"] == kind and spec["rate_hz"] == rate
+    assert spec["plant"][spec["plant"].index("--rate-hz") + 1] == str(rate)
+    mount = spec["venv_mount"]
+    assert mount[:3] == ["mount", "-t", "hostfs" if kind == "uml" else "9p"] and mount[-1] == "/opt/duav"
+    assert "ro" in mount[4].split(",")
+    sr.stage_files(scratch, ROOT / "deploy" / guest.UNIT, "uml")  # restaged for the other guest: no stale drop-in
+    assert not (files / "emulator.conf").exists()
+
+
+def test_auto_tries_uml_first_then_qemu() -> None:
+    assert sr.guest_order("auto") == ["uml", "qemu"]
+    assert sr.guest_order("qemu") == ["qemu"] and sr.guest_order("uml") == ["uml"]
 
 
 def test_the_scratch_directory_is_not_under_tmp() -> None:
@@ -205,6 +252,16 @@ def test_the_recorded_run_passes_every_step(tmp_path: Path, frames: list[sr.Fram
     assert [v.step for v in verdicts] == list(sr.STEPS)
     assert all(v.ok for v in verdicts), [v.line() for v in verdicts if not v.ok]
     assert "TRACKING, law tde-ismc-smooth, 50 Hz" in verdicts[3].detail
+
+
+def test_a_run_at_another_rate_than_the_guests_fails_install_and_ready(tmp_path: Path, frames: list[sr.Frame]) -> None:
+    """The recorded run is the qemu guest's (50 Hz): judged as the UML guest's (100 Hz) its config and its status
+    are wrong, and the steps that judge the status say so."""
+    ev = evidence(tmp_path, frames)
+    ev.rate_hz = sr.GUEST_RATE_HZ["uml"]
+    failed = {v.step: v.detail for v in sr.judge(ev) if not v.ok}
+    assert set(failed) == {"install", "ready", "watchdog", "kill"}, failed
+    assert "rate_hz = 100" in failed["install"] and "not READY and TRACKING" in failed["ready"]
 
 
 def test_the_capture_decodes_to_tracking_then_one_neutral_frame_and_a_status(frames: list[sr.Frame]) -> None:
