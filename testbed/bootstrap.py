@@ -107,8 +107,14 @@ def lock(args: argparse.Namespace) -> int:
     return 0
 
 
+#: a terminal's colour codes: pytest colours its lines where stdout is a terminal (the UML guest's console is one)
+ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
 def tally(line: str) -> dict[str, int] | None:
-    """The counts of pytest's closing line (``{"passed": 241, "failed": 1}``), or None for any other line."""
+    """The counts of pytest's closing line (``{"passed": 241, "failed": 1}``), coloured or not, or None for any
+    other line."""
+    line = ANSI_ESCAPE.sub("", line)
     if not CLOSING_LINE.match(line.strip()):
         return None
     return {k: int(n) for n, k in re.findall(r"(\d+) (passed|failed|errors?|skipped|xfailed|xpassed)", line)}

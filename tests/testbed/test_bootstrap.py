@@ -22,9 +22,10 @@ def test_tally_reads_the_closing_line_of_a_real_pytest_run(tmp_path: Path) -> No
         "@pytest.mark.skip(reason='x')\n"
         "def test_d(): pass\n"
     )
-    for quiet in ([], ["-q"]):
+    # --color=yes: what pytest prints where its stdout is a terminal, as on the UML guest's console
+    for options in ([], ["-q"], ["-q", "--color=yes"]):
         out = subprocess.run(
-            [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", *quiet, str(tmp_path)],
+            [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", *options, str(tmp_path)],
             capture_output=True,
             text=True,
             cwd=tmp_path,
