@@ -42,6 +42,29 @@ from firmware_py.wire.messages import LAW_NAMES
 SECTIONS = ("controller", "realtime", "limits", "model", "gains", "smooth", "preview", "sysid", "wire", "dronecan")
 WIRE_PROFILES = ("dbc", "dronecan")  # per link: the project's DBC frames, or DroneCAN (firmware_py.wire.profile)
 RUDDER_SIGNAL = ("RUDDER_CMD", "RUDDER_1")  # the wire range of every rudder command
+# When a parameter set over the bus (uavcan.protocol.param.GetSet, firmware_py.params) takes effect, by key:
+# TRACKING: between two ticks in any state (the laws' gains: the next command moves at most the slew limit);
+# IDLE: between two ticks outside TRACKING and FAILSAFE only, refused in them (what the law or the safety layer is
+# built from: the law is rebuilt, which forgets its state, and the rudders are neutral then anyway);
+# RESTART: accepted and saved (ExecuteOpcode SAVE), applied by the next start (rates, ids, timeouts: what the task,
+# the UNITLESS scale or the bus addressing is built from). "" : not a bus parameter.
+CHANGE_TRACKING, CHANGE_IDLE, CHANGE_RESTART = "tracking", "idle", "restart"
+BUS_CHANGES = (CHANGE_TRACKING, CHANGE_IDLE, CHANGE_RESTART)
+#: each section's default class; a key may say otherwise (``bus=``). realtime, sysid and wire are off the bus: the
+#: first needs privileges, the second is an experiment's (SYSID_CMD is its run-time path), and a wire profile set
+#: to dbc over the bus would leave a node no DroneCAN client could reach again.
+_SECTION_CHANGE = {
+    "controller": CHANGE_RESTART,
+    "realtime": "",
+    "limits": CHANGE_IDLE,
+    "model": CHANGE_IDLE,
+    "gains": CHANGE_TRACKING,
+    "smooth": CHANGE_IDLE,
+    "preview": CHANGE_IDLE,
+    "sysid": "",
+    "wire": "",
+    "dronecan": CHANGE_RESTART,
+}
 
 
 class ConfigError(ValueError):
@@ -62,10 +85,13 @@ class Key:
     low_open: bool = False  # the range excludes ``low``
     nonzero: bool = False  # 0 is excluded (the laws divide by K)
     choices: tuple[str, ...] = ()
+    bus: str = ""  # when a change over the bus takes effect (CHANGE_*), "" if the key is not a bus parameter
 
     def allowed(self) -> str:
         if self.choices:
             return "one of " + ", ".join(self.choices)
+        if self.kind is str:
+            return "a directory path, or empty"
         if self.kind is bool:
             return "true or false"
         if self.kind is tuple:
@@ -148,6 +174,14 @@ class ControllerSettings:
     spin_us: float = _key(
         200.0, "controller", "busy-wait before each deadline after sleeping", unit="us", low=0.0, high=10000.0
     )
+    state_dir: str = _key(
+        "",
+        "controller",
+        "directory of the parameter state file (parameters.json, written by a DroneCAN ExecuteOpcode SAVE and "
+        "applied over this file at the next start); empty: $STATE_DIRECTORY (systemd's StateDirectory=), else none",
+        kind=str,
+        bus="",
+    )
     sched_fifo_priority: int = _key(
         0,
         "realtime",
@@ -180,6 +214,7 @@ class ControllerSettings:
         low=0.0,
         high=_RUDDER_RANGE_DEG,
         low_open=True,
+        bus=CHANGE_RESTART,  # also the UNITLESS ArrayCommand's full scale, which the servos are set up for
     )
     rudder_rate_limit_deg_s: float = _key(
         400.0, "limits", 'rudder slew-rate limit ("inf": none)', unit="deg/s", low=0.0, high=math.inf, low_open=True
@@ -218,6 +253,7 @@ class ControllerSettings:
         unit="s",
         low=0.0,
         high=1000.0,
+        bus=CHANGE_IDLE,  # the filter's coefficient is made with the law
     )
     k_s: float = _key(SmcGains().k_s, "gains", "SMC surface gain K_s", unit="1/s", low=0.0, high=1e6)
     k_dot: float = _key(
@@ -315,6 +351,7 @@ class ControllerSettings:
         "before READY=1 (a CTRL_CMD selecting one then follows its plan at once): none, one of "
         "a-d, or all",
         choices=("none", *REFERENCES, "all"),
+        bus=CHANGE_RESTART,  # made at start-up
     )
     plan_latency_s: float = _key(
         1.0,
@@ -326,6 +363,7 @@ class ControllerSettings:
         unit="s",
         low=0.001,
         high=600.0,
+        bus=CHANGE_RESTART,
     )
 
     # system identification (SYSID_CMD): the cap of every excitation, and one the controller starts itself
@@ -480,9 +518,9 @@ class ControllerSettings:
         dt = self.period_s if dt_s is None else dt_s
         model = self.nominal_model() if model is None else model
         if law == "tde-ismc":
-            return TdeIsmc(model, TdeIsmcGains(self.k_sigma, self.k_i, self.k_n), dt, self.tde_filter_s)
+            return TdeIsmc(model, self.gains(law), dt, self.tde_filter_s)  # type: ignore[arg-type]
         if law == "smc":
-            return Smc(model, SmcGains(self.k_s, self.k_dot), dt)
+            return Smc(model, self.gains(law), dt)  # type: ignore[arg-type]
         if law == "tde-ismc-smooth":
             return TdeIsmcSmooth(model, self.smooth_design(), dt)
         if law == "smc-smooth":
@@ -522,6 +560,15 @@ class ControllerSettings:
         """The configured rudder limits, with a wire quantum (0: none)."""
         return RudderLimits(self.rudder_limit_deg, self.rudder_rate_limit_deg_s, resolution_deg)
 
+    def gains(self, law: str) -> TdeIsmcGains | SmcGains | None:
+        """The gains of law ``law`` (a CLI name) that may change while it runs (``[gains]``), None for a law whose
+        parameters are all designed at its construction (the smooth laws, tde-preview)."""
+        if law == "tde-ismc":
+            return TdeIsmcGains(self.k_sigma, self.k_i, self.k_n)
+        if law == "smc":
+            return SmcGains(self.k_s, self.k_dot)
+        return None
+
 
 def _keys() -> dict[str, Key]:
     out = {}
@@ -529,7 +576,8 @@ def _keys() -> dict[str, Key]:
         section, doc, spec = f.metadata["key"]
         spec = dict(spec)
         kind = str if "choices" in spec else spec.pop("kind", float)
-        out[f.name] = Key(f.name, section, doc, kind=kind, **spec)
+        bus = spec.pop("bus", _SECTION_CHANGE[section] if kind is not tuple else "")
+        out[f.name] = Key(f.name, section, doc, kind=kind, bus=bus, **spec)
     return out
 
 
@@ -543,6 +591,10 @@ def check(name: str, value: Any) -> Any:
     if key.choices:
         if value not in key.choices:
             raise ConfigError(f"{where}: allowed values are {', '.join(key.choices)}")
+        return value
+    if key.kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: allowed {key.allowed()}")
         return value
     if key.kind is bool:
         if not isinstance(value, bool):
@@ -602,11 +654,17 @@ def load_toml(path: Path) -> dict[str, Any]:
     return flat
 
 
-def build(file: Path | None = None, **overrides: Any) -> ControllerSettings:
-    """Defaults, then the file, then the non-None overrides (command-line flags); all validated."""
+def build(file: Path | None = None, state: dict[str, Any] | None = None, **overrides: Any) -> ControllerSettings:
+    """Defaults, then the file, then ``state`` (the parameters a DroneCAN SAVE kept, ``firmware_py.params``), then
+    the non-None overrides (command-line flags); all validated."""
     values: dict[str, Any] = load_toml(file) if file else {}
+    values.update(state or {})
     values.update({k: v for k, v in overrides.items() if v is not None})
-    settings = replace(ControllerSettings(), **{k: check(k, v) for k, v in values.items()})
+    return validate(replace(ControllerSettings(), **{k: check(k, v) for k, v in values.items()}))
+
+
+def validate(settings: ControllerSettings) -> ControllerSettings:
+    """``settings`` if the keys agree with each other (each one's own range is ``check``'s), else ``ConfigError``."""
     if settings.feedback_timeout_ms < 1000.0 / settings.rate_hz:
         raise ConfigError(
             f"[controller] feedback_timeout_ms = {settings.feedback_timeout_ms:g} is shorter than one "

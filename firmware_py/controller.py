@@ -45,6 +45,13 @@ capped at ``sysid_max_amplitude_deg``; a request the controller cannot run (a fr
 amplitude or duration, start above end) is refused and counted (``sysid_refused``). The ``[sysid]`` keys may name
 an excitation the controller starts itself, once per run, after ``sysid_start_s`` of TRACKING.
 ``CTRL_STATUS.SYSID_ACTIVE`` is set while one runs (and by a status that follows a tick with one).
+
+Parameters (DroneCAN ``param.GetSet`` / ``ExecuteOpcode``, ``firmware_py.params``): a ``ServiceRequest`` is an input
+frame like any other, so it is served between ticks, with the state the core is in at that moment: a changed running
+configuration is applied at once (``apply_settings``: a gain into the running law, an IDLE parameter by rebuilding
+the law and the limits, which ``Parameters`` allows only outside TRACKING and FAILSAFE) and the next tick is the
+first to use it; the response goes out with that tick's messages. SAVE and ERASE are file work for the shell
+(``state_actions``; it answers through ``on_state_done``).
 """
 
 from __future__ import annotations
@@ -53,11 +60,12 @@ import collections
 import math
 from dataclasses import dataclass, field
 
-from firmware_py.config import ControllerSettings
+from firmware_py.config import CHANGE_IDLE, KEYS, ControllerSettings
 from firmware_py.control.excitation import Excitation
 from firmware_py.control.laws import ControlLaw, PlanRequest
 from firmware_py.control.limits import limit_rudder
 from firmware_py.control.references import ReferenceSpec, YawReference, evaluate, get_reference
+from firmware_py.params import Parameters, StateAction
 from firmware_py.wire import dbc
 from firmware_py.wire.codec import Accepted, Rejected, RejectReason
 from firmware_py.wire.messages import (
@@ -77,6 +85,7 @@ from firmware_py.wire.messages import (
     law_by_name,
     law_name,
 )
+from firmware_py.wire.services import EXECUTE_OPCODE, GET_SET, ServiceRequest, ServiceResponse
 
 E2E_REASONS = frozenset({RejectReason.CRC_MISMATCH, RejectReason.STALE_COUNTER, RejectReason.COUNTER_JUMP})
 NEUTRAL = (0.0, 0.0, 0.0, 0.0)
@@ -134,10 +143,22 @@ class TickReport:
 class ControllerCore:
     """State machine + law + limits + status, driven by decoded frames and an external clock."""
 
-    def __init__(self, settings: ControllerSettings, *, autostart: bool = False, start_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        settings: ControllerSettings,
+        *,
+        autostart: bool = False,
+        start_s: float = 0.0,
+        base: ControllerSettings | None = None,
+    ) -> None:
         self.settings = settings
         self.dt_s = settings.period_s
-        self.limits = settings.rudder_limits(resolution_deg=dbc.scale("RUDDER_CMD", "RUDDER_1"))
+        self._resolution_deg = dbc.scale("RUDDER_CMD", "RUDDER_1")
+        self.limits = settings.rudder_limits(resolution_deg=self._resolution_deg)
+        # the bus parameters; ``base``: the configuration without the state file (what SAVE compares against)
+        self.params = Parameters(settings, base)
+        self.replies: list[ServiceResponse] = []  # service responses, sent with the next tick's messages
+        self.state_actions: list[tuple[StateAction, ServiceRequest]] = []  # SAVE / ERASE for the shell
         self.state = CtrlState.BOOT
         self.law_id = law_by_name(settings.law)
         self.law: ControlLaw = settings.make_law(settings.law)
@@ -232,7 +253,45 @@ class ControllerCore:
                 self.law = self.settings.make_law(law_name(msg.law))
             if fresh:  # a law that plans ahead asks for its plan now (made off the task, see the module docstring)
                 self._select(now_s)
+        elif isinstance(msg, ServiceRequest):
+            self._serve(msg, now_s)
         return None
+
+    # -- parameters -----------------------------------------------------------------------------------------
+    def _serve(self, req: ServiceRequest, now_s: float) -> None:
+        """A GetSet or ExecuteOpcode request, between ticks (see the module docstring)."""
+        if req.service == GET_SET:
+            answer, running = self.params.get_set(req.request, self.state)
+            if running is not None:
+                self.apply_settings(running, now_s)
+            self.replies.append(ServiceResponse(GET_SET, answer, req.client))
+        elif req.service == EXECUTE_OPCODE:
+            action = self.params.execute_opcode(req.request.get("opcode"))
+            if action is None:
+                self.replies.append(ServiceResponse(EXECUTE_OPCODE, {"argument": 0, "ok": False}, req.client))
+            else:
+                self.state_actions.append((action, req))
+
+    def on_state_done(self, action: StateAction, req: ServiceRequest, error: str | None) -> None:
+        """The shell did (``error`` None) or could not do ``action``: the ExecuteOpcode response."""
+        saved = ", ".join(f"{k} = {v!r}" for k, v in self.params.saved().items()) or "none"
+        what = f"{action.kind.upper()} ({'parameters saved: ' + saved if action.kind == 'save' else 'state file'})"
+        self.params.events.append(f"ExecuteOpcode {what}: " + ("done" if error is None else f"failed: {error}"))
+        self.replies.append(ServiceResponse(EXECUTE_OPCODE, {"argument": 0, "ok": error is None}, req.client))
+
+    def apply_settings(self, new: ControllerSettings, now_s: float) -> None:
+        """Run with ``new`` from the next tick: the running law's gains take the new ones (its state is kept: the
+        command moves from the last one sent, slew limited); a changed IDLE parameter rebuilds the law and the
+        limits (``Parameters`` allows that only outside TRACKING and FAILSAFE, where the rudders are neutral and
+        the law is reset on entering TRACKING anyway)."""
+        old, self.settings = self.settings, new
+        changed = [n for n in KEYS if getattr(old, n) != getattr(new, n)]
+        name = law_name(self.law_id)
+        if any(KEYS[n].bus == CHANGE_IDLE for n in changed):
+            self.limits = new.rudder_limits(resolution_deg=self._resolution_deg)
+            self.law = new.make_law(name)
+        elif (gains := new.gains(name)) is not None:
+            self.law.gains = gains  # type: ignore[union-attr]
 
     def on_plan(self, request: PlanRequest, plans: object, *, ready: bool = False) -> None:
         """Finished plans of ``request`` (from the shell's planner): ``ready`` when made before READY=1 (followed at
@@ -464,6 +523,9 @@ class ControllerCore:
             self._latched = 0
             self._sysid_latched = False
             self.max_lateness_us = 0.0
+        if self.replies:  # service responses after the rudders
+            sent += self.replies  # type: ignore[arg-type]
+            self.replies = []
         return TickReport(self.state, rudder, saturated, sent)
 
     def status(self) -> CtrlStatus:

@@ -13,15 +13,22 @@ controller's clock is the simulation's: each valid feedback is one period, so ev
 stall timeout (``stall_timeout_s``) catches a dead plant: with no valid feedback for that long the task keeps
 time itself, one period per tick of its own, so the feedback timeout then trips FAILSAFE and neutral frames
 keep coming (a dead plant is detected after ``stall_timeout_s`` plus ``feedback_timeout_ms``).
+
+Parameters on the bus: the core decides (``firmware_py.params``); this shell writes or removes the state file
+(``state_dir``/parameters.json) when the core asks (an ExecuteOpcode SAVE / ERASE, before the next tick; written to
+a temporary file, flushed to the disk and renamed over the old one, so a power cut leaves the old file or the new
+one, never half of one) and logs every parameter change and refusal.
 """
 
 from __future__ import annotations
 
 import gc
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import can
 from hdrh.histogram import HdrHistogram
@@ -128,6 +135,8 @@ class ControllerNode:
         sleep: Callable[[float], None] = time.sleep,
         notifier: Notifier | None = None,
         planner: PlanService | None = None,
+        base: ControllerSettings | None = None,
+        state_dir: Path | None = None,
     ) -> None:
         self.endpoint = BusEndpoint(
             bus,
@@ -143,7 +152,8 @@ class ControllerNode:
         self.settings = settings
         self.clock = clock
         self.sleep = sleep
-        self.core = ControllerCore(settings, autostart=autostart, start_s=clock())
+        self.core = ControllerCore(settings, autostart=autostart, start_s=clock(), base=base)
+        self.state_dir = state_dir  # where SAVE writes (None: SAVE and ERASE are answered not ok)
         self.now_s = self.core.tracking_since_s  # the core's time of the frame or tick being handled
         self.summary = Summary()
         self._lateness_us, self._tick_us = Tally(self.summary.lateness_us), Tally(self.summary.tick_us)
@@ -194,6 +204,32 @@ class ControllerNode:
                 else:
                     core.on_plan(request, plans)
 
+    # -- the state file -----------------------------------------------------------------------------------------
+    def serve_state(self) -> None:
+        """Do the SAVE / ERASE the core asked for and tell it how that went (it answers the client)."""
+        from firmware_py.params import STATE_FILE
+
+        actions, self.core.state_actions = self.core.state_actions, []
+        for action, request in actions:
+            error = None
+            if self.state_dir is None:
+                error = "no state directory ([controller] state_dir, --state-dir or $STATE_DIRECTORY)"
+            else:
+                path = self.state_dir / STATE_FILE
+                try:
+                    if action.kind == "save":
+                        tmp = path.with_suffix(".tmp")
+                        with open(tmp, "w", encoding="utf-8") as f:
+                            f.write(action.text)
+                            f.flush()
+                            os.fsync(f.fileno())
+                        os.replace(tmp, path)
+                    else:
+                        path.unlink(missing_ok=True)
+                except OSError as exc:
+                    error = f"{path}: {exc.strerror or exc}"
+            self.core.on_state_done(action, request, error)
+
     # -- one tick ---------------------------------------------------------------------------------------------
     def receive(self, frame: can.Message, now_s: float):
         self.now_s = now_s
@@ -219,6 +255,8 @@ class ControllerNode:
         t0 = time.perf_counter()
         if self.core.plan_requests or self.planner.in_flight:
             self.serve_plans(now_s)
+        if self.core.state_actions:  # SAVE / ERASE: file work, rare (an operator's request)
+            self.serve_state()
         report = self.core.tick(now_s)
         self.send(report, now_s)
         self._tick_us.record(round((time.perf_counter() - t0) * 1e6))
@@ -233,6 +271,10 @@ class ControllerNode:
             for event in self.core.sysid_events:
                 log.info("%s", event)
             self.core.sysid_events.clear()
+        if self.core.params.events:  # a parameter changed or a change was refused (rare)
+            for event in self.core.params.events:
+                log.info("%s", event)
+            self.core.params.events.clear()
         self.supervise(self.clock())
         return report
 

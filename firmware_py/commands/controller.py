@@ -85,6 +85,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="this controller's DroneCAN node id, 1..127 (default: 10)",
     )
+    p.add_argument(
+        "--state-dir",
+        type=config_key("state_dir"),
+        metavar="DIR",
+        help="directory of the parameter state file (parameters.json: what a DroneCAN ExecuteOpcode SAVE wrote, "
+        "applied over the TOML at start; flags still override it) (default: [controller] state_dir, else "
+        "$STATE_DIRECTORY, which systemd's StateDirectory= sets, else none: SAVE is refused)",
+    )
+    p.add_argument(
+        "--print-params",
+        nargs="*",
+        metavar="NAME",
+        help="print the DroneCAN bus parameters (uavcan.protocol.param.GetSet: index, name, type, default, range, "
+        "when a change takes effect), all of them or those NAMEd, and exit (2 naming an unknown NAME)",
+    )
+    p.add_argument("--json", action="store_true", help="with --print-params: the list as JSON")
     p.add_argument("--autostart", action="store_true", help="arm and track at boot without waiting for CTRL_CMD")
     p.add_argument(
         "--sysid",
@@ -154,9 +170,10 @@ def sysid_spec(text: str) -> dict[str, object]:
 def _do_controller(args: argparse.Namespace) -> int:
     """Build the settings, open the bus, run until the duration ends or a stop signal arrives."""
     import logging
+    import os
     from pathlib import Path
 
-    from firmware_py import config, installcheck, realtime
+    from firmware_py import config, installcheck, params, realtime
     from firmware_py.endpoint import install_stop_handlers
     from firmware_py.node import ControllerNode
     from firmware_py.sdnotify import Notifier
@@ -164,6 +181,8 @@ def _do_controller(args: argparse.Namespace) -> int:
     if args.print_config:
         sys.stdout.write(config.render_toml())
         return 0
+    if args.print_params is not None:
+        return _print_params(args.print_params, args.json)
     if args.check_install:
         if (problem := installcheck.problem()) is not None:
             print(f"duav controller: error: {problem}", file=sys.stderr)
@@ -172,8 +191,7 @@ def _do_controller(args: argparse.Namespace) -> int:
         if not args.check_config:
             return 0
     file = args.check_config or args.config
-    settings = config.build(
-        Path(file) if file else None,
+    flags = dict(
         rate_hz=args.rate_hz,
         law=args.law,
         timing=args.task_timing,
@@ -184,13 +202,28 @@ def _do_controller(args: argparse.Namespace) -> int:
         actuators=args.actuators,
         attitude=args.attitude,
         node_id=args.node_id,
+        state_dir=args.state_dir,
         **(args.sysid or {}),
     )
+    # the start's configuration (defaults, TOML, flags), then the same with the state file over the TOML
+    base = config.build(Path(file) if file else None, **flags)
+    state_dir = params.state_directory(base, os.environ)
+    saved = _read_state(state_dir)
+    try:
+        settings = config.build(Path(file) if file else None, state=saved, **flags) if saved else base
+    except config.ConfigError as exc:
+        raise config.ConfigError(f"{exc} (with the state file {state_dir / params.STATE_FILE})") from None
     if args.check_config:
         print(f"{args.check_config}: valid; the effective settings:")
         print(config.describe(settings))
         return 0
     setup_logging(args.verbose)
+    if saved:
+        logging.getLogger("duav.controller").info(
+            "state file %s applied: %s",
+            state_dir / params.STATE_FILE,  # type: ignore[operator]
+            ", ".join(f"{k} = {getattr(settings, k)!r}" for k in saved),
+        )
     try:
         for done in realtime.apply(settings):
             logging.getLogger("duav.controller").info("real time: %s", done)
@@ -202,10 +235,52 @@ def _do_controller(args: argparse.Namespace) -> int:
     node: ControllerNode | None = None
     install_stop_handlers(lambda sig: node.stop(sig) if node is not None else early.append(sig))
     notifier = Notifier.from_environment(unset_environment=True)  # a no-op outside systemd
-    node = ControllerNode(open_bus(args), settings, autostart=args.autostart, notifier=notifier)
+    node = ControllerNode(
+        open_bus(args), settings, autostart=args.autostart, notifier=notifier, base=base, state_dir=state_dir
+    )
     for sig in early:
         node.stop(sig)
     node.run(settings.timing, args.duration)
+    return 0
+
+
+def _read_state(state_dir: object) -> dict[str, object]:
+    """The parameters of the state file in ``state_dir`` (none if there is no directory or no file yet)."""
+    from pathlib import Path
+
+    from firmware_py import config, params
+
+    if state_dir is None:
+        return {}
+    path = Path(state_dir) / params.STATE_FILE  # type: ignore[arg-type]
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        return {}
+    except OSError as exc:
+        raise config.ConfigError(f"state file {path} cannot be read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise config.ConfigError(f"state file {path} is not UTF-8 text: fix it or delete it") from None
+    return params.parse_state(text, str(path))
+
+
+def _print_params(names: list[str], as_json: bool) -> int:
+    """``--print-params [NAME ...]``."""
+    import json
+
+    from firmware_py import config, params
+
+    try:
+        wanted = [params.lookup(n).index for n in names]
+    except config.ConfigError as exc:
+        print(f"duav controller: error: {exc}", file=sys.stderr)
+        return 2
+    rows = [r for r in params.table() if not wanted or r["index"] in wanted]
+    if as_json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    for r in rows:  # the range as the configuration states it (an open bound included)
+        print(f"{r['index']:3d} {r['name']:<24} {r['type']:<7} {r['default']!s:>17}  {r['change']:<8}  {r['allowed']}")
     return 0
 
 

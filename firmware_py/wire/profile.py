@@ -32,6 +32,7 @@ from typing import Any
 from firmware_py.wire import dbc, dsdl, transfer
 from firmware_py.wire.codec import MAX_DELTA_COUNTER, Accepted, Rejected, RejectReason
 from firmware_py.wire.messages import CtrlStatus, FeedbackStatus, RudderCmd, YawFeedback
+from firmware_py.wire.services import EXECUTE_OPCODE, GET_SET, Client, ServiceRequest, ServiceResponse
 
 ARRAY_COMMAND = "uavcan.equipment.actuator.ArrayCommand"
 ACTUATOR_STATUS = "uavcan.equipment.actuator.Status"
@@ -366,6 +367,8 @@ class DroneCanLink:
             can_id, frames = ahrs_solution(s.ahrs_node_id, msg.yaw_deg, msg.yaw_rate_deg_s, self._ahrs_tid)
             self._ahrs_tid = (self._ahrs_tid + 1) % transfer.TRANSFER_ID_MODULO
             return [(can_id, f) for f in frames]
+        if type(msg) is ServiceResponse and self.node is not None:
+            return self.node.response(msg)
         return None
 
     def _command(self, cmd: RudderCmd) -> list[tuple[int, bytes]]:
@@ -402,8 +405,7 @@ class DroneCanLink:
         message_type = -1 if can_id & 0x80 else (can_id >> 8) & 0xFFFF  # a service: no message type
         if self.role == CONTROLLER:
             if message_type == -1:
-                self.node.take(can_id, data)  # type: ignore[union-attr]
-                return None
+                return self.node.take(can_id, data)  # type: ignore[union-attr]
             if s.attitude and message_type == self._solution_id:
                 return self.attitude.feed(can_id, data)
             if s.actuators:
@@ -570,9 +572,18 @@ def node_health_mode(state: int, faults: int) -> tuple[str, str, int, int]:
     return health, mode, int(state) & 0x7, int(faults) & 0xFFFF
 
 
+#: ExecuteOpcode's opcodes by their DSDL value, named as ``firmware_py.params`` knows them (OPCODE_SAVE: "save")
+OPCODES = {
+    int(v): k.removeprefix("OPCODE_").lower()
+    for k, v in dsdl.constants(EXECUTE_OPCODE).items()
+    if k.startswith("OPCODE_")
+}
+
+
 class NodeServices:
-    """NodeStatus every ``status_every`` CTRL_STATUS (1 Hz), and the answer to GetNodeInfo requests addressed to
-    ``node_id`` (name, software version, a unique id); responses wait in ``pending`` until the next send."""
+    """NodeStatus every ``status_every`` CTRL_STATUS (1 Hz), the answer to GetNodeInfo requests addressed to
+    ``node_id`` (name, software version, a unique id; into ``pending`` until the next send), and the parameter
+    services' requests to it as ``ServiceRequest`` for the core (their ``ServiceResponse`` back: ``response``)."""
 
     def __init__(self, node_id: int, status_every: int, unique_id: bytes, version: tuple[int, int]) -> None:
         _check_node_id(node_id, "controller")
@@ -580,7 +591,8 @@ class NodeServices:
         self.unique_id, self.version = unique_id[:16].ljust(16, b"\0"), version
         self._status = dsdl.data_type(NODE_STATUS)
         self._info = dsdl.data_type(GET_NODE_INFO)
-        self._rx = transfer.Reassembler({(self._info.data_type_id, True): self._info.crc_seed})
+        self._services = {t.data_type_id: t for t in map(dsdl.data_type, (GET_NODE_INFO, GET_SET, EXECUTE_OPCODE))}
+        self._rx = transfer.Reassembler({(t.data_type_id, True): t.crc_seed for t in self._services.values()})
         self._statuses = 0
         self._tid = 0
         self._last: dict[str, int] = {
@@ -592,6 +604,8 @@ class NodeServices:
         }
         self.pending: list[tuple[int, bytes]] = []
         self.info_requests = 0
+        self.service_requests = 0  # GetSet and ExecuteOpcode requests handed to the core
+        self.malformed_requests = 0
 
     def _node_status(self, state: int, faults: int) -> dict[str, int]:
         c = self._status.constants
@@ -617,15 +631,29 @@ class NodeServices:
         self._tid = (self._tid + 1) % transfer.TRANSFER_ID_MODULO
         return [(can_id, f) for f in frames]
 
-    def take(self, can_id: int, data: bytes | bytearray) -> None:
-        """A service frame: a GetNodeInfo request to this node is answered (into ``pending``)."""
+    def take(self, can_id: int, data: bytes | bytearray) -> Accepted | None:
+        """A service frame: a GetNodeInfo request to this node is answered (into ``pending``); a complete GetSet or
+        ExecuteOpcode request to it is ``Accepted(ServiceRequest)`` (its request decoded by the generated codec;
+        ExecuteOpcode's opcode by its name in ``OPCODES``, an unknown one as its number)."""
         if not can_id & 0x80 or not can_id & 0x8000 or (can_id >> 8) & 0x7F != self.node_id:
-            return
-        if (can_id >> 16) & 0xFF != self._info.data_type_id:
-            return
+            return None
+        service = self._services.get((can_id >> 16) & 0xFF)
+        if service is None:
+            return None
         got = self._rx.feed(can_id, data)
         if not isinstance(got, transfer.Transfer):
-            return
+            return None
+        client = Client(got.header.source, got.transfer_id, got.header.priority)
+        if service is not self._info:
+            try:
+                request = service.request.decode(got.payload)  # type: ignore[union-attr]
+            except ValueError:
+                self.malformed_requests += 1
+                return None
+            if service.name == EXECUTE_OPCODE:
+                request["opcode"] = OPCODES.get(request["opcode"], request["opcode"])
+            self.service_requests += 1
+            return Accepted(ServiceRequest(service.name, request, client), 0, can_id)  # type: ignore[arg-type]
         self.info_requests += 1
         major, minor = self.version
         payload = self._info.response.encode(
@@ -636,7 +664,14 @@ class NodeServices:
                 "name": NODE_NAME.encode(),
             }
         )
-        reply = transfer.service_id(
-            got.header.priority, self._info.data_type_id, False, got.header.source, self.node_id
-        )
-        self.pending += [(reply, f) for f in transfer.frames(payload, got.transfer_id, self._info.crc_seed)]
+        self.pending += self._frames(self._info, payload, client)
+        return None
+
+    def _frames(self, service: dsdl.DataType, payload: bytes, client: Client) -> list[tuple[int, bytes]]:
+        reply = transfer.service_id(client.priority, service.data_type_id, False, client.node_id, self.node_id)
+        return [(reply, f) for f in transfer.frames(payload, client.transfer_id, service.crc_seed)]
+
+    def response(self, msg: ServiceResponse) -> list[tuple[int, bytes]]:
+        """The frames of a response the core made (encoded by the generated codec of its service)."""
+        service = dsdl.data_type(msg.service)
+        return self._frames(service, service.response.encode(msg.response), msg.client)  # type: ignore[union-attr]
