@@ -142,7 +142,7 @@ def test_the_key_table_is_the_settings_fields_with_their_declared_kinds() -> Non
         kinds["cpu_affinity"],
     ) == (str, str, float, int, bool, tuple)
     assert table["recovery_frames"] == Key(
-        "recovery_frames", "controller", table["recovery_frames"].doc, kind=int, low=1, high=10000
+        "recovery_frames", "controller", table["recovery_frames"].doc, kind=int, low=1, high=10000, bus="restart"
     )
     assert table["rudder_limit_deg"].low_open and not table["rate_hz"].low_open
 
