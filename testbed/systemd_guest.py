@@ -133,17 +133,20 @@ def install_file(step: dict, src: Path, dest: str, mode: str = "0644") -> None:
 
 
 def prepare_filesystem(venv_mount: list[str]) -> dict:
-    """Make the README's paths writable in the guest, without touching the host: /etc becomes an overlay (its
-    changes in a tmpfs), /opt a tmpfs holding the venv the host made at /opt/duav, mounted read-only by
-    ``venv_mount`` (qemu: its own 9p export, cached in the guest's memory; UML: the host's copy through hostfs),
-    never copied (its 4400 files would take minutes under TCG)."""
+    """Make the README's paths writable in the guest, without touching the host: /etc and /var/lib (where systemd
+    makes the unit's ``StateDirectory=``) become overlays (their changes in a tmpfs), /opt a tmpfs holding the venv
+    the host made at /opt/duav, mounted read-only by ``venv_mount`` (qemu: its own 9p export, cached in the guest's
+    memory; UML: the host's copy through hostfs), never copied (its 4400 files would take minutes under TCG)."""
     WORK.mkdir(parents=True, exist_ok=True)
     machine_id = Path("/etc/machine-id").read_text()  # the running system's (systemd may have mounted it)
-    for sub in ("etc-upper", "etc-work"):
-        (WORK / sub).mkdir(exist_ok=True)
-    overlay = f"lowerdir=/etc,upperdir={WORK / 'etc-upper'},workdir={WORK / 'etc-work'}"
+    overlays = []
+    for where, name in (("/etc", "etc"), ("/var/lib", "var-lib")):
+        for sub in (f"{name}-upper", f"{name}-work"):
+            (WORK / sub).mkdir(exist_ok=True)
+        options = f"lowerdir={where},upperdir={WORK / f'{name}-upper'},workdir={WORK / f'{name}-work'}"
+        overlays.append(["mount", "-t", "overlay", "overlay", "-o", options, where])
     commands = [
-        ["mount", "-t", "overlay", "overlay", "-o", overlay, "/etc"],
+        *overlays,
         ["mount", "-t", "tmpfs", "-o", "mode=0755", "tmpfs", "/opt"],
         ["mkdir", "/opt/duav"],
         venv_mount,
