@@ -15,9 +15,8 @@ time itself, one period per tick of its own, so the feedback timeout then trips 
 keep coming (a dead plant is detected after ``stall_timeout_s`` plus ``feedback_timeout_ms``).
 
 Parameters on the bus: the core decides (``firmware_py.params``); this shell writes or removes the state file
-(``state_dir``/parameters.json) when the core asks (an ExecuteOpcode SAVE / ERASE, before the next tick; written to
-a temporary file, flushed to the disk and renamed over the old one, so a power cut leaves the old file or the new
-one, never half of one) and logs every parameter change and refusal.
+(``state_dir``/parameters.json, ``write_state``) when the core asks (an ExecuteOpcode SAVE / ERASE), in a writer
+thread of its own so that the file's fsync never delays a tick, and logs every parameter change and refusal.
 """
 
 from __future__ import annotations
@@ -27,6 +26,7 @@ import logging
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +37,7 @@ from firmware_py.config import ControllerSettings
 from firmware_py.control.laws import PlanRequest, make_plans
 from firmware_py.controller import ControllerCore, TickReport
 from firmware_py.endpoint import BusEndpoint, Throttled, dronecan_link, install_stop_handlers
+from firmware_py.params import STATE_FILE, StateAction
 from firmware_py.planning import PlanService
 from firmware_py.realtime import quiet_collector
 from firmware_py.scheduler import DeadlineScheduler
@@ -122,6 +123,28 @@ class Summary:
         )
 
 
+def write_state(state_dir: Path | None, action: StateAction) -> str | None:
+    """Do one SAVE (``action.text`` to ``state_dir``/parameters.json: a temporary file, flushed to the disk and
+    renamed over the old one, so a power cut leaves the old file or the new one, never half of one) or ERASE;
+    None when done, else why not (the client's reply says not ok)."""
+    if state_dir is None:
+        return "no state directory ([controller] state_dir, --state-dir or $STATE_DIRECTORY)"
+    path = state_dir / STATE_FILE
+    try:
+        if action.kind == "save":
+            tmp = path.with_suffix(".tmp")
+            with open(tmp, "w", encoding="utf-8") as f:
+                f.write(action.text)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        else:
+            path.unlink(missing_ok=True)
+    except OSError as exc:
+        return f"{path}: {exc.strerror or exc}"
+    return None
+
+
 class ControllerNode:
     """Wires a bus endpoint and ``ControllerCore``; ``clock``/``sleep`` are injectable for tests."""
 
@@ -154,6 +177,8 @@ class ControllerNode:
         self.sleep = sleep
         self.core = ControllerCore(settings, autostart=autostart, start_s=clock(), base=base)
         self.state_dir = state_dir  # where SAVE writes (None: SAVE and ERASE are answered not ok)
+        self._state_writer: ThreadPoolExecutor | None = None  # started by the first SAVE / ERASE
+        self._state_jobs: list[tuple[Future[str | None], StateAction, object]] = []
         self.now_s = self.core.tracking_since_s  # the core's time of the frame or tick being handled
         self.summary = Summary()
         self._lateness_us, self._tick_us = Tally(self.summary.lateness_us), Tally(self.summary.tick_us)
@@ -206,29 +231,21 @@ class ControllerNode:
 
     # -- the state file -----------------------------------------------------------------------------------------
     def serve_state(self) -> None:
-        """Do the SAVE / ERASE the core asked for and tell it how that went (it answers the client)."""
-        from firmware_py.params import STATE_FILE
-
-        actions, self.core.state_actions = self.core.state_actions, []
-        for action, request in actions:
-            error = None
-            if self.state_dir is None:
-                error = "no state directory ([controller] state_dir, --state-dir or $STATE_DIRECTORY)"
-            else:
-                path = self.state_dir / STATE_FILE
-                try:
-                    if action.kind == "save":
-                        tmp = path.with_suffix(".tmp")
-                        with open(tmp, "w", encoding="utf-8") as f:
-                            f.write(action.text)
-                            f.flush()
-                            os.fsync(f.fileno())
-                        os.replace(tmp, path)
-                    else:
-                        path.unlink(missing_ok=True)
-                except OSError as exc:
-                    error = f"{path}: {exc.strerror or exc}"
-            self.core.on_state_done(action, request, error)
+        """Before a tick: hand the SAVE / ERASE the core asked for to the state file's writer thread (an fsync may
+        take tens of milliseconds on a companion computer's SD card: never inside the task), and give the core the
+        outcome of those that finished (it answers the client then: OK only once the file is on the disk). In
+        feedback timing (lockstep) the tick waits for the file instead, so that the reply's tick is reproducible."""
+        if self.core.state_actions:
+            if self._state_writer is None:
+                self._state_writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="duav-state")
+            for action, request in self.core.state_actions:
+                job = self._state_writer.submit(write_state, self.state_dir, action)
+                self._state_jobs.append((job, action, request))
+            self.core.state_actions.clear()
+        lockstep = self.settings.timing == "feedback"
+        while self._state_jobs and (lockstep or self._state_jobs[0][0].done()):
+            job, action, request = self._state_jobs.pop(0)
+            self.core.on_state_done(action, request, job.result())
 
     # -- one tick ---------------------------------------------------------------------------------------------
     def receive(self, frame: can.Message, now_s: float):
@@ -255,7 +272,7 @@ class ControllerNode:
         t0 = time.perf_counter()
         if self.core.plan_requests or self.planner.in_flight:
             self.serve_plans(now_s)
-        if self.core.state_actions:  # SAVE / ERASE: file work, rare (an operator's request)
+        if self.core.state_actions or self._state_jobs:  # SAVE / ERASE: rare (an operator's request)
             self.serve_state()
         report = self.core.tick(now_s)
         self.send(report, now_s)
@@ -386,6 +403,8 @@ class ControllerNode:
         s.id_conflicts = self.core.id_conflicts
         s.transitions = self.core.transition_count
         s.states_seen = [st.name for st in self.core.states_seen]
+        if self._state_writer is not None:  # a SAVE under way is finished, never cut off
+            self._state_writer.shutdown(wait=True)
         self.endpoint.close()
         self.planner.close()
         log.info("summary: %s", s.text())
