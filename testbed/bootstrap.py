@@ -279,7 +279,19 @@ def test(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     try:
         host_code, host = run_pytest(
-            [sys.executable, "-m", "pytest", "-m", "not vcan", "-q", "-p", "no:cacheprovider", *host_workers()]
+            [
+                sys.executable,
+                "-m",
+                "pytest",
+                "-m",
+                "not vcan",
+                "-q",
+                "-p",
+                "no:cacheprovider",
+                "--durations",
+                "10",  # the slowest ten, for whoever looks for the phase's waste
+                *host_workers(),
+            ]
         )
     except KeyboardInterrupt:
         if beside is not None:
