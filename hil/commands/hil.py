@@ -97,7 +97,7 @@ def _do_hil(args: argparse.Namespace) -> int:
 
     from firmware_py.commands import setup_logging
     from hil import faults
-    from hil.orchestrate import HilRun, default_interface, run_hil
+    from hil.orchestrate import HilRun, controller_settings, default_interface, run_hil
 
     faults.parse(args.fault)  # refuse bad faults before starting anything
     if args.sysid:
@@ -139,7 +139,7 @@ def _do_hil(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         result = run_hil(run)
-        results.append((law, result))
+        results.append((law, controller_settings(run), result))
         if not args.json:
             print(f"law {law}, recording: {result.log}")
             print(result.report.text())
@@ -148,17 +148,27 @@ def _do_hil(args: argparse.Namespace) -> int:
             code = 1
     if args.json:
         docs = [
-            {"interface": interface, "law": law, "log": str(r.log), "log_error": r.log_error, **r.report.as_dict()}
-            for law, r in results
+            {
+                "interface": interface,
+                "law": law,
+                "reference": args.reference,
+                "fault": args.fault,
+                "actuators": settings.actuators,  # the flag's, or the configuration's
+                "attitude": settings.attitude,
+                "log": str(r.log),
+                "log_error": r.log_error,
+                **r.report.as_dict(),
+            }
+            for law, settings, r in results
         ]
         print(json.dumps(docs if several else docs[0]))
     if args.plot:
         from hil.plots import bus_figure, rudder_comparison
 
-        for law, r in results:
+        for law, _, r in results:
             name = f"hil_tracking_{law}.png" if several else "hil_tracking.png"
             print(f"wrote {bus_figure(r.report, Path(args.plot), name, law)}", file=sys.stderr)
         if several:
-            path = rudder_comparison([(law, r.report) for law, r in results], Path(args.plot))
+            path = rudder_comparison([(law, r.report) for law, _, r in results], Path(args.plot))
             print(f"wrote {path}", file=sys.stderr)
     return code

@@ -108,7 +108,19 @@ def test_duav_hil_json_metrics_and_decode_cli(tmp_path: Path) -> None:
     met = subprocess.run([*cli, "metrics", str(log), "--json"], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert met.returncode == 0, met.stderr
     assert {k: v for k, v in json.loads(met.stdout).items()} == {
-        k: v for k, v in hil.items() if k not in ("interface", "law", "log", "log_error")
+        k: v
+        for k, v in hil.items()
+        if k
+        not in (
+            "interface",
+            "law",
+            "reference",
+            "fault",
+            "actuators",
+            "attitude",
+            "log",
+            "log_error",
+        )
     }
     dec = subprocess.run([*cli, "decode", str(log)], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert dec.returncode == 0 and "RUDDER_CMD" in dec.stdout and "ok" in dec.stdout
