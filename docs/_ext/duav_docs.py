@@ -1,13 +1,18 @@
 """Sphinx directives that put the project's own output on the pages, so no figure is typed in by hand.
 
 ``duav-table``
-    A table from a ``duav ... --json`` document: run at build time (``:command:``, the arguments after ``duav``)
+    A table from a ``duav ... --json`` document: run at build time (``:command:``, the arguments after ``duav``;
+    several commands separated by `` ; ``)
     or read from a stored run (``:stored: NAME``, ``docs/figures/NAME.json``, see ``stored_figures.py``; the
     page then says the command and the date it ran). ``:rows:`` is the dotted path of the list (or object) whose
-    items are the rows (empty: the document itself, a list or one object); ``:where: key=value`` keeps some
+    items are the rows (empty: the document itself, a list or one object; a comma list: the object at each path is
+    one row); ``:where: key=value`` keeps some
     rows; each line of the body is one column, ``header = path :format``, the path dotted into the row
-    (``rmse.p95``; ``#`` the row's key when ``:rows:`` names an object, ``*`` the document itself), the format a
-    Python format spec. ``:python: module:attribute`` renders a table the code owns (dataclasses as their fields).
+    (``rmse.p95``; ``#`` the row's key when ``:rows:`` names an object, ``*`` the document itself; ``a / b`` the
+    quotient of two paths), the format a Python format spec. Several stored runs are joined one after the other,
+    or side by side with ``:join: path,...`` (rows matched on those paths; ``N:path`` reads run N's row).
+    ``:python: module:attribute`` renders a table the code owns (dataclasses as their fields; ``attribute()``: what
+    that function returns).
 
 ``duav-figure``
     A PNG written by a ``duav ... --plot DIR`` command at build time (``:command:`` without ``--plot``, ``:file:``
@@ -70,21 +75,58 @@ def dig(doc: Any, path: str) -> Any:
 
 
 def rows_of(doc: Any, rows: str, where: str) -> list[tuple[str, Any]]:
-    """(key, row) pairs: the items of the list at ``rows``, or the (name, value) pairs of the object there."""
-    at = dig(doc, "" if rows == "*" else rows)
-    pairs = (
-        list(at.items())
-        if isinstance(at, dict) and rows
-        else [(str(i), r) for i, r in enumerate(at if isinstance(at, list) else [at])]
-    )
+    """(key, row) pairs: the items of the list at ``rows``, or the (name, value) pairs of the object there; with a
+    comma list of paths, the object at each path is one row (its key the path)."""
+    if "," in rows:
+        pairs = [(path.strip(), dig(doc, path.strip())) for path in rows.split(",")]
+    else:
+        at = dig(doc, "" if rows == "*" else rows)
+        pairs = (
+            list(at.items())
+            if isinstance(at, dict) and rows
+            else [(str(i), r) for i, r in enumerate(at if isinstance(at, list) else [at])]
+        )
     for cond in filter(None, where.split(",")):
         key, _, want = cond.partition("=")
         pairs = [(k, r) for k, r in pairs if str(dig(r, key.strip())) == want.strip()]
     return pairs
 
 
+def join_rows(docs: list[Any], rows: str, where: str, on: str) -> list[tuple[str, Any]]:
+    """Several runs side by side: each row of the first run, with the row of every other run that has the same
+    values at the ``on`` paths (a comma list), as a tuple (a column's ``N:path`` reads run N's row)."""
+    keys = [k.strip() for k in on.split(",")]
+    runs = [rows_of(d, rows, where) for d in docs]
+    joined = []
+    for key, first in runs[0]:
+        want = [dig(first, k) for k in keys]
+        others = [next((r for _, r in run if [dig(r, k) for k in keys] == want), None) for run in runs[1:]]
+        if any(r is None for r in others):
+            raise KeyError(f"no row with {dict(zip(keys, want, strict=True))} in every run")
+        joined.append((key, (first, *others)))
+    return joined
+
+
+def value(key: str, row: Any, path: str) -> Any:
+    """A column's value: ``#`` the row's key, ``a / b`` the quotient of two paths, ``N:path`` run N's row of a
+    joined table (no ``N:``: the first run's), else the dotted path into the row."""
+    if " / " in path:
+        num, den = (value(key, row, p.strip()) for p in path.split(" / ", 1))
+        return None if num is None or den is None else num / den
+    if path == "#":
+        return key
+    if isinstance(row, tuple):
+        run, _, path = path.rpartition(":")
+        row = row[int(run or 0)]
+    return dig(row, path)
+
+
 def cell(key: str, row: Any, path: str, fmt: str) -> str:
-    value = key if path == "#" else dig(row, path)
+    return text_of(value(key, row, path), fmt)
+
+
+def text_of(value: Any, fmt: str) -> str:
+    """A value as its table cell shows it."""
     if value is None:
         return "-"
     if isinstance(value, bool):
@@ -137,22 +179,23 @@ class DuavTable(SphinxDirective):
         "python": directives.unchanged,
         "rows": directives.unchanged,
         "where": directives.unchanged,
+        "join": directives.unchanged,
         "plot": directives.unchanged,
     }
 
     def run(self) -> list[nodes.Node]:
         stored = self.options.get("stored")
         out: list[nodes.Node] = []
-        if stored:  # one stored run, or several (a comma list) whose rows are joined
+        docs_: list[Any] = []  # one --json document per run
+        if stored:  # one stored run, or several (a comma list)
             names = [n.strip() for n in stored.split(",")]
             missing = [n for n in names if not (stored_figures.FIGURES / f"{n}.json").is_file()]
             if missing:
                 raise self.error(
                     f"no stored run {', '.join(missing)}: python3 docs/_ext/stored_figures.py " + " ".join(missing)
                 )
-            records = [stored_figures.load(n) for n in names]
-            docs_ = []
-            for name, record in zip(names, records, strict=True):
+            for name in names:
+                record = stored_figures.load(name)
                 self.env.note_dependency(str(stored_figures.FIGURES / f"{name}.json"))
                 docs_.append(record["output"])
                 note = nodes.paragraph()
@@ -161,25 +204,34 @@ class DuavTable(SphinxDirective):
                 note += nodes.Text(f", run {record['date']} (duav {record['duav_version']}):")
                 out.append(note)
                 out.append(nodes.literal_block(record["command"], record["command"], language="sh"))
-            doc = docs_[0] if len(docs_) == 1 else [row for d in docs_ for row in (d if isinstance(d, list) else [d])]
         elif "python" in self.options:  # a table the code owns: module:attribute, dataclasses as their fields
             module, _, attr = self.options["python"].partition(":")
-            obj = getattr(importlib.import_module(module), attr)
-            doc = json.loads(json.dumps(obj, default=lambda o: dataclasses.asdict(o)))
+            obj = getattr(importlib.import_module(module), attr.removesuffix("()"))
+            if attr.endswith("()"):  # a function of no arguments: what it returns
+                obj = obj()
+            docs_.append(json.loads(json.dumps(obj, default=lambda o: dataclasses.asdict(o))))
             out.append(
                 nodes.paragraph("", "", nodes.Text("From "), nodes.literal(attr, f"{module}.{attr}"), nodes.Text(":"))
             )
-        else:
-            argv = shlex.split(self.options["command"])
-            if "plot" in self.options:  # the same run also writes a figure (--plot DIR), shown after the table
-                plot = plot_run(self, argv, self.options["plot"])
-                doc = json.loads(_runs[tuple([*argv, "--plot", str(plot.parent)])])
-            else:
-                doc = json.loads(run_duav(argv))
-            text = "duav " + " ".join(argv)
+        else:  # one command, or several separated by " ; "
+            argvs = [shlex.split(c) for c in self.options["command"].split(" ; ")]
+            for argv in argvs:
+                if "plot" in self.options:  # the same run also writes a figure (--plot DIR), shown after the table
+                    plot = plot_run(self, argv, self.options["plot"])
+                    docs_.append(json.loads(_runs[tuple([*argv, "--plot", str(plot.parent)])]))
+                else:
+                    docs_.append(json.loads(run_duav(argv)))
+            text = "\n".join("duav " + " ".join(argv) for argv in argvs)
             out.append(nodes.literal_block(text, text, language="sh"))
         cols = parse_columns(list(self.content))
-        pairs = rows_of(doc, self.options.get("rows", ""), self.options.get("where", ""))
+        rows, where = self.options.get("rows", ""), self.options.get("where", "")
+        if "join" in self.options:  # the runs side by side, their rows matched on the :join: paths
+            try:
+                pairs = join_rows(docs_, rows, where, self.options["join"])
+            except KeyError as exc:
+                raise self.error(str(exc)) from exc
+        else:  # the runs' rows one after the other
+            pairs = [pair for d in docs_ for pair in rows_of(d, rows, where)]
         body = [[cell(k, r, path, fmt) for _, path, fmt in cols] for k, r in pairs]
         out.append(table_node([h for h, _, _ in cols], body))
         if "plot" in self.options:

@@ -132,8 +132,8 @@ def test_a_key_means_one_quantity_the_error_of_the_measured_yaw_is_named_so_ever
     assert {"results[].rmse", "results[].rmse_measured", "results[].iae_measured"} <= sim
 
 
-def _stored_tables() -> list[tuple[str, list[str], str, str, list[tuple[str, str, str]]]]:
-    """Every ``duav-table`` of the pages that reads stored runs: (page, names, rows, where, columns)."""
+def _stored_tables() -> list[tuple[str, list[str], str, str, str, list[tuple[str, str, str]]]]:
+    """Every ``duav-table`` of the pages that reads stored runs: (page, names, rows, where, join, columns)."""
     found = []
     for page in sorted(DOCS.glob("*.md")):
         for block in re.findall(r"```\{duav-table\}\n(.*?)```", page.read_text(), flags=re.S):
@@ -146,6 +146,7 @@ def _stored_tables() -> list[tuple[str, list[str], str, str, list[tuple[str, str
                         [n.strip() for n in options["stored"].split(",")],
                         options.get("rows", ""),
                         options.get("where", ""),
+                        options.get("join", ""),
                         duav_docs.parse_columns(body),
                     )
                 )
@@ -154,26 +155,38 @@ def _stored_tables() -> list[tuple[str, list[str], str, str, list[tuple[str, str
 
 def test_every_stored_run_is_the_command_its_page_names_and_holds_every_figure_the_page_shows() -> None:
     tables = _stored_tables()
-    assert {n for _, names, *_ in tables for n in names} >= {
-        "robustness-seed0",
-        "bound",
-        "bench",
-        "identify-montecarlo",
-        "identify-lockstep",
-    }
+    shown = {n for _, names, *_ in tables for n in names}
+    assert shown >= {"robustness-seed0", "bound", "bench", "identify-montecarlo", "identify-lockstep"}
+    assert shown == set(stored_figures.COMMANDS), set(stored_figures.COMMANDS) ^ shown  # none stored for nothing
     for path in sorted(stored_figures.FIGURES.glob("*.json")):
         record = json.loads(path.read_text())
         assert record["name"] == path.stem and path.stem in stored_figures.COMMANDS, path
         assert record["command"] == stored_figures.command_text(path.stem), path  # the command the page shows
         assert re.fullmatch(r"\d{4}-\d\d-\d\d \d\d:\d\d UTC", record["date"]), path
-    for page, names, rows, where, columns in tables:
-        for name in names:
-            record = stored_figures.load(name)
-            pairs = duav_docs.rows_of(record["output"], rows, where)
+    for page, names, rows, where, join, columns in tables:
+        outputs = [stored_figures.load(name)["output"] for name in names]
+        if join:  # runs side by side: every run has the same rows (by the join's keys), none left out
+            on = join.split(",")
+            keys = [
+                sorted(str([duav_docs.dig(r, k) for k in on]) for _, r in duav_docs.rows_of(o, rows, where))
+                for o in outputs
+            ]
+            assert all(k == keys[0] for k in keys), (page, names)
+            runs = [duav_docs.join_rows(outputs, rows, where, join)]
+        else:
+            runs = [duav_docs.rows_of(o, rows, where) for o in outputs]
+        for name, pairs in zip(names, runs, strict=False):
             assert pairs, (page, name, rows, where)
             for key, row in pairs:  # every cell the page renders is a value of the stored --json
                 for header, path, fmt in columns:
-                    value = key if path == "#" else duav_docs.dig(row, path)
+                    parts = [p.strip() for p in path.split(" / ")]
+                    values = [
+                        key
+                        if p == "#"
+                        else duav_docs.dig(row[int(p.rpartition(":")[0] or 0)] if join else row, p.rpartition(":")[2])
+                        for p in parts
+                    ]
+                    value = values[0] if len(values) == 1 else values[0] / values[1]
                     want = (
                         "-"
                         if value is None
@@ -232,3 +245,19 @@ def test_duav_version_is_the_package_metadata() -> None:
         [sys.executable, "-m", "duav", "--version"], capture_output=True, text=True, cwd=ROOT, timeout=120
     )
     assert out.returncode == 0 and out.stdout.strip() == f"duav {metadata.version('duav')}"
+
+
+def test_the_hand_recorded_mutation_counts_add_up() -> None:
+    """docs/mutation-testing.md's table is hand-recorded (mutmut has no JSON report): each module's mutants are its
+    killed, timeout, survived and not judged, and the row ``all`` is the sum of the modules'."""
+    page = (DOCS / "mutation-testing.md").read_text()
+    table = re.search(r"^\| module \| mutants \|.*?\n((?:\|.*\n)+)", page, flags=re.M)
+    assert table, "the per-module table of docs/mutation-testing.md"
+    rows = {}
+    for line in table.group(1).splitlines()[1:]:  # after the |---| line
+        name, *counts = (c.strip() for c in line.strip("|").split("|"))
+        rows[name] = [int(c) for c in counts]
+    for name, (mutants, *parts) in rows.items():
+        assert mutants == sum(parts), name
+    total = rows.pop("all")
+    assert total == [sum(col) for col in zip(*rows.values(), strict=True)]
