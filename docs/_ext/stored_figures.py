@@ -50,14 +50,20 @@ _PREVIEW_ROBUSTNESS = [
     "0.5",
     "--json",
 ]
+# docs/flight.md: tde-preview on streamed setpoints (the flight case)
+_FLIGHT_ROBUSTNESS = [*_PREVIEW_ROBUSTNESS[:2], "tde-preview,tde-ismc-smooth", "--reference-source", "setpoint"]
+_FLIGHT_ROBUSTNESS += _PREVIEW_ROBUSTNESS[5:]
+_FLIGHT_HIL = ["hil", "--interface", "virtual", "--lockstep", "--plant", "realistic", "--law", "tde-preview"]
+_FLIGHT_HIL += ["--reference-source", "setpoint"]
+_FLIGHT_FAULTS = {"delay": "delay=3", "noise": "noise=0:20:0.1"}
 _SYSID = "chirp:amplitude_deg=5,f_start_hz=0.05,f_end_hz=5,duration_s=20,start_s=1"
 
 #: name -> the duav command lines (the last one's --json is stored; a {log} in an argument is a scratch file)
 COMMANDS: dict[str, list[list[str]]] = {
     **{f"robustness-seed{s}": [[*_ROBUSTNESS, "--seed", str(s)]] for s in range(5)},
     **{f"preview-robustness-seed{s}": [[*_PREVIEW_ROBUSTNESS, "--seed", str(s)]] for s in range(5)},
-    # the full acceptance is --monte-carlo 50; the stored run is a smaller one of the same campaign
-    "identify-montecarlo": [["identify", "--monte-carlo", "5", "--seed", "0", "--json"]],
+    # the acceptance campaign: the nominal plant and 50 drawn ones
+    "identify-montecarlo": [["identify", "--monte-carlo", "50", "--seed", "0", "--json"]],
     "identify-lockstep": [
         [
             "hil",
@@ -78,6 +84,18 @@ COMMANDS: dict[str, list[list[str]]] = {
             "{log}",
         ],
         ["identify", "{log}", "--json"],
+    ],
+    **{f"flight-robustness-seed{s}": [[*_FLIGHT_ROBUSTNESS, "--seed", str(s)]] for s in range(5)},
+    **{
+        f"flight-hil-{name}-{ref}": [[*_FLIGHT_HIL, "--reference", ref, "--fault", fault, "--json"]]
+        for name, fault in _FLIGHT_FAULTS.items()
+        for ref in "abcd"
+    },
+    "flight-bound": [
+        [
+            *["bound", "--plant", "realistic", "--law", "tde-preview,tde-ismc-smooth,tde-ismc"],
+            *["--reference-source", "setpoint", "--json"],
+        ]
     ],
     "bound": [["bound", "--plant", "realistic", "--law", "tde-preview,tde-ismc-smooth,tde-ismc", "--json"]],
     "bench": [["bench", "--ticks", "20000", "--realtime-s", "30", "--json"]],
