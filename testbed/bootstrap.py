@@ -194,12 +194,12 @@ class Beside:
             self.proc.wait()
 
 
-def build_docs(source: Path = DOCS, html: Path = DOCS_HTML) -> int:
+def docs_argv(source: Path = DOCS, html: Path = DOCS_HTML) -> list[str]:
     """``sphinx-build -W --keep-going`` of ``source`` into ``html``, the environment fresh (``-E``: every figure the
-    build step runs comes from this checkout's code); its exit code (a warning is an error)."""
+    build step runs comes from this checkout's code); a warning is an error."""
     doctrees = html.parent / f"{html.name}.doctrees"
     # -j auto: the pages read in parallel, so the commands they run share the CPUs
-    cmd = [
+    return [
         sys.executable,
         "-m",
         "sphinx",
@@ -216,7 +216,11 @@ def build_docs(source: Path = DOCS, html: Path = DOCS_HTML) -> int:
         str(source),
         str(html),
     ]
-    return subprocess.run(cmd, cwd=ROOT).returncode
+
+
+def build_docs(source: Path = DOCS, html: Path = DOCS_HTML) -> int:
+    """Build the site (``docs_argv``); its exit code."""
+    return subprocess.run(docs_argv(source, html), cwd=ROOT).returncode
 
 
 def docs(args: argparse.Namespace) -> int:
@@ -233,15 +237,12 @@ def docs(args: argparse.Namespace) -> int:
 
 #: the checks that are no pytest run, each counted as one test: ruff's lint, ruff's format check, the docs build
 def checks() -> dict[str, int]:
+    """ruff's lint and format checks, their exit codes."""
     ruff = [sys.executable, "-m", "ruff"]
-    codes = {
+    return {
         "ruff check": subprocess.run([*ruff, "check", "."], cwd=ROOT).returncode,
         "ruff format --check": subprocess.run([*ruff, "format", "--check", "--quiet", "."], cwd=ROOT).returncode,
-        "docs": build_docs(),
     }
-    for name, code in codes.items():
-        say(f"{name}: {'ok' if code == 0 else f'FAILED (exit {code})'}")
-    return codes
 
 
 def host_workers() -> list[str]:
@@ -262,6 +263,8 @@ def test(args: argparse.Namespace) -> int:
     # TCG): after the host tests by default, because beside them on 2 cores the TCG guest's plant node never got to
     # send within the ready step's 420 s; --systemd-beside runs it beside them on a machine with CPUs to spare.
     # Never beside the vcan tests, whose real-time runs need the guest's CPU.
+    # The site's build (its pages run the project's commands for their figures: minutes of one CPU) goes beside the
+    # systemd phase, whose one-CPU guest mostly waits for systemd; with --systemd-beside, before the host tests.
     beside = Beside(systemd_argv) if args.systemd_beside else None
     if beside is not None:
         say("the systemd phase runs beside the checks and the host tests (its output follows them)")
@@ -269,13 +272,15 @@ def test(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     try:
         check_codes = checks()
+        phases["checks_s"] = time.monotonic() - t0
+        if beside is not None:
+            t0 = time.monotonic()
+            check_codes["docs"] = build_docs()
+            phases["docs_s"] = time.monotonic() - t0
     except KeyboardInterrupt:
         if beside is not None:
             beside.kill()
         raise
-    phases["checks_s"] = time.monotonic() - t0
-    totals["passed"] = sum(code == 0 for code in check_codes.values())
-    totals["failed"] = sum(code != 0 for code in check_codes.values())
     t0 = time.monotonic()
     try:
         host_code, host = run_pytest(
@@ -303,9 +308,20 @@ def test(args: argparse.Namespace) -> int:
     if beside is not None:
         systemd_code, systemd, phases["systemd_s"] = beside.collect(phases)
     else:
+        site = Beside(docs_argv())
+        phases["docs_beside"] = 1.0
         t0 = time.monotonic()
-        systemd_code, systemd = run_pytest(systemd_argv, phases)
+        try:
+            systemd_code, systemd = run_pytest(systemd_argv, phases)
+        except KeyboardInterrupt:
+            site.kill()
+            raise
         phases["systemd_s"] = time.monotonic() - t0
+        check_codes["docs"], _, phases["docs_s"] = site.collect()
+    for name, code in check_codes.items():
+        say(f"{name}: {'ok' if code == 0 else f'FAILED (exit {code})'}")
+    totals["passed"] = totals.get("passed", 0) + sum(code == 0 for code in check_codes.values())
+    totals["failed"] = totals.get("failed", 0) + sum(code != 0 for code in check_codes.values())
     for k, v in systemd.items():
         totals[k] = totals.get(k, 0) + v
     runner = [sys.executable, "-m", "testbed.vcan_runner", "--timeout", str(args.vcan_timeout), "--"]
@@ -355,13 +371,17 @@ def phase_line(phases: dict) -> str:
     vcan = phases.get("vcan_phase_s", 0.0) - (boot or 0.0)
     parts = [f"install {phases.get('install_s', 0):.0f} s"]
     if "checks_s" in phases:
-        parts.append(f"ruff and docs {phases['checks_s']:.0f} s")
+        parts.append(f"ruff {phases['checks_s']:.0f} s")
+    if "docs_s" in phases and not phases.get("docs_beside"):
+        parts.append(f"docs {phases['docs_s']:.0f} s")
     parts.append(f"host tests {phases.get('host_tests_s', 0):.0f} s")
     if "systemd_s" in phases:
         where = [f"{phases['systemd_guest']}, {phases['systemd_hz']:g} Hz"] if "systemd_guest" in phases else []
         if phases.get("systemd_beside"):
             where.append("beside the checks and the host tests")
         parts.append(f"systemd {phases['systemd_s']:.0f} s" + (f" ({'; '.join(where)})" if where else ""))
+    if "docs_s" in phases and phases.get("docs_beside"):
+        parts.append(f"docs {phases['docs_s']:.0f} s (beside the systemd phase)")
     guest = phases.get("guest", "?")
     parts += [f"{guest} guest boot {boot:.0f} s"] if boot is not None else [f"guest boot - (vcan0 {guest})"]
     rate = phases.get("realtime_hz")

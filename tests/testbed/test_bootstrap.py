@@ -92,6 +92,13 @@ def test_phase_line() -> None:
     assert "host tests 123 s, systemd 111 s (uml, 100 Hz), qemu guest boot" in phase_line(
         {**with_systemd, "systemd_s": 111.2, "systemd_guest": "uml", "systemd_hz": 100.0}
     )
+    # the site's build: beside the systemd phase by default, before the host tests with --systemd-beside
+    assert "ruff 9 s, host tests 123 s, systemd 401 s, docs 150 s (beside the systemd phase), qemu" in phase_line(
+        {**with_systemd, "checks_s": 9.2, "docs_s": 150.3, "docs_beside": 1.0}
+    )
+    assert "ruff 9 s, docs 150 s, host tests 123 s, systemd 401 s (beside the checks" in phase_line(
+        {**with_systemd, "checks_s": 9.2, "docs_s": 150.3, "systemd_beside": 1.0}
+    )
 
 
 @pytest.mark.parametrize(
