@@ -331,7 +331,8 @@ def test_a_dronecan_node_checks_the_commands_node_services_getset_and_save_on_vc
     commanded = [r[0] for r in rudders[:-1]]  # the last one: the neutral command of the stop
     assert rudders[-1] == (0.0,) * 4
     assert commanded == pytest.approx(with_set[: len(commanded)], abs=0.02)  # float16 UNITLESS: <= 35*2**-11 deg
-    change = next(k for k, (a, b) in enumerate(zip(with_set, without, strict=False)) if a != b)
+    change = next((k for k, (a, b) in enumerate(zip(with_set, without, strict=False)) if a != b), None)
+    assert change is not None, "the set of k_sigma changed no rudder command"
     diff = max(abs(a - b) for a, b in zip(commanded[change:], without[change:], strict=False))
     print(
         f"run 1: k_sigma set at step {change} of {len(commanded)}; without the set the rudders differ by {diff:.2f} deg"
