@@ -249,7 +249,8 @@ def host_workers() -> list[str]:
     """pytest-xdist's workers for the host tests, one per CPU (measured on 2 cores: 159 s against 230 s in one
     process); a machine with one CPU runs them in this process."""
     cpus = os.cpu_count() or 1
-    return ["-n", str(cpus)] if cpus > 1 else []
+    # loadgroup: a module marked xdist_group (an expensive module-scoped fixture) stays on one worker
+    return ["-n", str(cpus), "--dist", "loadgroup"] if cpus > 1 else []
 
 
 def test(args: argparse.Namespace) -> int:

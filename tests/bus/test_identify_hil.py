@@ -18,6 +18,9 @@ from firmware_py.wire.logread import CanLog
 from firmware_py.wire.messages import CtrlStatus, RudderCmd
 from hil.plant import PLANTS
 
+#: one xdist worker runs this module, so that its recording (a HIL run on the bus) is made once, not once per worker
+pytestmark = pytest.mark.xdist_group("test_identify_hil")
+
 ROOT = Path(__file__).resolve().parents[2]
 SYSID = "chirp:amplitude_deg=5,f_start_hz=0.05,f_end_hz=5,duration_s=20,start_s=1"
 TOLERANCE = {"k": 0.03, "q": 0.15, "p": 0.15, "rudder_lag_s": 0.05}

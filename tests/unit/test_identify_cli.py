@@ -12,6 +12,9 @@ import pytest
 
 from tests.unit.sysid_logs import excitation_run, frames_of, write_candump
 
+#: one xdist worker runs this module, so that its logs (a lockstep excitation run) are made once, not once per worker
+pytestmark = pytest.mark.xdist_group("test_identify_cli")
+
 ROOT = Path(__file__).resolve().parents[2]
 TRUE = {"k": -0.501 * 0.8, "q": -0.46975 * 1.25, "p": -0.1905 * 0.9, "rudder_lag_s": 1.3}
 

@@ -11,6 +11,10 @@ from pathlib import Path
 
 import pytest
 
+#: one xdist worker runs this module, so that its venv (a wheel built and installed: about a minute) is made
+#: once, not once per worker
+pytestmark = pytest.mark.xdist_group("test_wheel")
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
