@@ -265,7 +265,7 @@ def test(args: argparse.Namespace) -> int:
     # send within the ready step's 420 s; --systemd-beside runs it beside them on a machine with CPUs to spare.
     # Never beside the vcan tests, whose real-time runs need the guest's CPU.
     # The site's build (its pages run the project's commands for their figures: minutes of one CPU) goes beside the
-    # systemd phase, whose one-CPU guest mostly waits for systemd; with --systemd-beside, before the host tests.
+    # systemd phase, niced, whose one-CPU guest mostly waits for systemd; with --systemd-beside, before the host tests.
     beside = Beside(systemd_argv) if args.systemd_beside else None
     if beside is not None:
         say("the systemd phase runs beside the checks and the host tests (its output follows them)")
@@ -309,7 +309,9 @@ def test(args: argparse.Namespace) -> int:
     if beside is not None:
         systemd_code, systemd, phases["systemd_s"] = beside.collect(phases)
     else:
-        site = Beside(docs_argv())
+        # niced: the guest's controller must start within the unit's own TimeoutStartSec=30s (measured: beside a
+        # build at the same priority on a loaded host, three restarts in a row timed out)
+        site = Beside(["nice", "-n", "10", *docs_argv()])
         phases["docs_beside"] = 1.0
         t0 = time.monotonic()
         try:
