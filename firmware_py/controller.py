@@ -107,6 +107,8 @@ _FEEDBACK_TIMEOUT, _E2E_ERROR, _BUS_ERROR, _SATURATED, _OVERRUN, _ID_CONFLICT = 
 NODE = "CONTROLLER"  # this node's name in the DBC
 STATES_KEPT = 64  # the summary keeps the last this many states: memory stays flat however often the state changes
 _FAILSAFE_FAULTS = _FEEDBACK_TIMEOUT | _E2E_ERROR | _BUS_ERROR
+#: the faults that are reasons for FAILSAFE (the node logs each as it is raised)
+FAILSAFE_FAULTS = _FAILSAFE_FAULTS
 # what the TRACKING path compares every tick, as module constants: an enum member looked up on its class costs about
 # 0.13 us in CPython 3.11 (the metaclass), a global a few nanoseconds
 _TRACKING, _TRACK, _SETPOINT = CtrlState.TRACKING, ModeReq.TRACK, Reference.SETPOINT

@@ -35,7 +35,7 @@ from hdrh.histogram import HdrHistogram
 
 from firmware_py.config import ControllerSettings
 from firmware_py.control.laws import PlanRequest, make_plans
-from firmware_py.controller import ControllerCore, TickReport
+from firmware_py.controller import FAILSAFE_FAULTS, ControllerCore, TickReport
 from firmware_py.endpoint import BusEndpoint, Throttled, dronecan_link, install_stop_handlers
 from firmware_py.params import STATE_FILE, StateAction
 from firmware_py.planning import PlanService
@@ -178,6 +178,7 @@ class ControllerNode:
         self.core = ControllerCore(settings, autostart=autostart, start_s=clock(), base=base)
         self.state_dir = state_dir  # where SAVE writes (None: SAVE and ERASE are answered not ok)
         self._state_writer: ThreadPoolExecutor | None = None  # started by the first SAVE / ERASE
+        self._causes = 0  # the reasons for FAILSAFE active after the last tick (int bits of CtrlFault)
         self._state_jobs: list[tuple[Future[str | None], StateAction, object]] = []
         self.now_s = self.core.tracking_since_s  # the core's time of the frame or tick being handled
         self.summary = Summary()
@@ -278,12 +279,16 @@ class ControllerNode:
         self.send(report, now_s)
         self._tick_us.record(round((time.perf_counter() - t0) * 1e6))
         self.summary.ticks += 1
+        causes = self.core.faults & FAILSAFE_FAULTS
         if self.core.transitions:  # every transition of this tick, in order (state changes only: rare)
             for before, after in self.core.transitions:
                 log.info("state %s -> %s (faults %r)", before.name, after.name, CtrlFault(self.core.faults))
             self.core.transitions.clear()
             if self._ready:  # the first tick's state goes out with READY=1
                 self.notifier.status(self.status_text())
+        elif causes & ~self._causes:  # a reason for FAILSAFE raised with no change of state (in FAILSAFE already)
+            log.info("fault %r raised, state %s", CtrlFault(causes & ~self._causes), self.core.state.name)
+        self._causes = causes
         if self.core.sysid_events:  # an excitation started, ended or was refused (rare)
             for event in self.core.sysid_events:
                 log.info("%s", event)

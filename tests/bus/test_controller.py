@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import logging
 import math
 
 import can
@@ -417,6 +418,23 @@ def test_error_frames_are_bus_errors_and_never_escape(rig: Rig) -> None:
     assert rig.node.core.bus_error_count == rig.settings.bus_error_burst
     assert rig.node.core.state == CtrlState.FAILSAFE and rig.node.core.faults & CtrlFault.BUS_ERROR
     assert rig.rudders(frames) == [(0.0,) * 4]
+
+
+def test_a_reason_for_failsafe_raised_while_in_failsafe_is_logged(rig: Rig, caplog: pytest.LogCaptureFixture) -> None:
+    """The vcan link-down test caught it under load: the feedback timeout put the controller in FAILSAFE first, so
+    the bus error burst that followed changed no state and appeared in no log line. Each reason is logged as raised."""
+    track(rig)
+    for _ in range(round(rig.settings.feedback_timeout_ms / 1e3 / PERIOD) + 2):  # the plant falls silent
+        rig.tick()
+    assert rig.node.core.state == CtrlState.FAILSAFE and not rig.node.core.faults & CtrlFault.BUS_ERROR
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="duav.controller"):
+        for _ in range(rig.settings.bus_error_burst):
+            rig.plant.send(can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8)))
+        rig.tick()
+        rig.tick()  # still raised: said once
+    raised = [r.getMessage() for r in caplog.records if "raised" in r.getMessage()]
+    assert raised == [f"fault {CtrlFault.BUS_ERROR!r} raised, state FAILSAFE"]
 
 
 def test_config_refuses_a_timeout_shorter_than_a_period() -> None:
