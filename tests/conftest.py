@@ -9,6 +9,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -64,6 +65,25 @@ def pytest_unconfigure(config: pytest.Config) -> None:
     if config.stash.get(_FORKSERVERS, None):
         os.environ.pop(forkserver.ENV_VAR, None)
         os.environ.pop("DUAV_LAUNCHER", None)
+
+
+# --------------------------------------------------------------------------- the codec built inside the test (issue 31)
+
+
+@pytest.fixture
+def fresh_codec() -> Iterator[None]:
+    """The codec's specs (``codec.specs()``, ``specs_by_id()``: ``functools.cache``) built inside the test that uses
+    them, not once per process at collection.  mutmut runs every mutant in a fork of the process that collected and
+    ran the clean tests, so a cached spec there was built by the unmutated ``_spec`` / ``_layout`` /
+    ``_raw_interval``: an ``Encoder()`` or ``Decoder()`` of the real DBC would never see a mutant of the generation.
+    Building the specs costs about 1.5 ms."""
+    from firmware_py.wire import codec
+
+    codec.specs.cache_clear()
+    codec.specs_by_id.cache_clear()
+    yield
+    codec.specs.cache_clear()
+    codec.specs_by_id.cache_clear()
 
 
 # --------------------------------------------------------------------------- vcan

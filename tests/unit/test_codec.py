@@ -46,6 +46,8 @@ from firmware_py.wire.messages import (
     YawSetpoint,
 )
 
+pytestmark = pytest.mark.usefixtures("fresh_codec")  # the specs built in each test, under mutmut's mutant
+
 PROTECTED = {"CTRL_CMD", "YAW_FEEDBACK", "RUDDER_CMD", "YAW_SETPOINT"}
 
 

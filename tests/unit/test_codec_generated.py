@@ -42,6 +42,8 @@ from firmware_py.wire.messages import (
 )
 from tests.bus.test_receive_fuzz import N_FRAMES, SEED, _frames
 
+pytestmark = pytest.mark.usefixtures("fresh_codec")  # the specs built in each test, under mutmut's mutant
+
 
 @pytest.fixture(scope="module")
 def corpus() -> list[can.Message]:

@@ -85,6 +85,8 @@ PROPERTY = settings(
     database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
+
+pytestmark = pytest.mark.usefixtures("fresh_codec")  # the specs built in each test, under mutmut's mutant
 NAME = "PROP_MSG"  # the DBC name of the class ``PropMsg``
 FRAME_ID = 0x123
 DATA_IDS = bytes((0x23 + 17 * k) % 256 for k in range(16))
