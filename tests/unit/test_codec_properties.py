@@ -31,7 +31,20 @@ Mutants of ``firmware_py/wire/codec.py`` left alive because the code they change
 * ``MessageSpec.to_signals``: ``zip(names, value, strict=True)`` with ``strict`` False, None or left out: the line
   before refuses a tuple of the wrong length, so the lengths are always equal;
 * ``MessageSpec.from_signals``: ``zip(self.fields, self.converters, strict=True)`` with ``strict`` None, False or left
-  out: ``_spec`` makes one converter per field, so the two are always of one length.
+  out: ``_spec`` makes one converter per field, so the two are always of one length;
+* ``Decoder.resync`` 7, ``self._jump.pop(None, None)`` for ``pop(name, None)`` (one message's reset keeps its last
+  jump): the jump is consulted only when a frame is ``delta > max_delta_counter`` after the reference, which after a
+  reset needs an accepted frame first, and accepting a frame drops the message's jump;
+* ``_raw_interval`` 18, 28, 30, 32, 33 (the search for one raw value inside, from which ``edge`` bisects to both
+  ends): the interval found does not depend on which inside value the search starts from, only on finding one.
+  ``else 1`` for ``else 0`` (18): the guess is not finite only for the unchecked ``(-inf, inf)``, where every raw
+  value is inside; ``range(guess - 3, ...)`` or ``range(..., guess + 4)`` (28, 30): a wider window finds an inside
+  value only where the original's finds one too (the interval is centred on the guess, so if it holds an integer it
+  holds the one nearest its centre, ``guess``, or else an end of the bit field, which the fallback tries);
+  ``r_min < r`` or ``r < r_max`` (32, 33): the fallback tries ``r_min`` and ``r_max`` right after;
+* ``_raw_interval`` 17, ``math.isfinite(lo - hi)`` for ``math.isfinite(lo + hi)``: not strictly equivalent, but
+  the two differ only where ``lo + hi`` overflows a float (both ends beyond 8.9e307: the mutant then fails at
+  start-up with ``OverflowError``), a range no signal of a CAN contract has; left, not tested.
 """
 
 from __future__ import annotations
