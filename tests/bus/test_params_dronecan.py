@@ -30,6 +30,7 @@ from firmware_py.wire.codec import Accepted, Encoder
 from firmware_py.wire.messages import CtrlCmd, FeedbackStatus, Law, ModeReq, Reference, YawFeedback
 from firmware_py.wire.services import Client as ReplyTo
 from firmware_py.wire.services import ServiceRequest
+from tests.dronecan_client import service_request
 
 P = dronecan.uavcan.protocol.param
 NODE, CLIENT = 42, 100
@@ -57,17 +58,9 @@ class DronecanClient:
         self.bus.send(self.dbc.encode_can(msg))  # type: ignore[arg-type]
 
     def request(self, payload: object) -> None:
-        frames = dt.Transfer(
-            transfer_id=self.tid,
-            source_node_id=CLIENT,
-            dest_node_id=NODE,
-            service_not_message=True,
-            request_not_response=True,
-            payload=payload,
-        ).to_frames()
+        for msg in service_request(payload, self.tid, CLIENT, NODE):
+            self.bus.send(msg)
         self.tid = (self.tid + 1) % 32
-        for f in frames:
-            self.bus.send(can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True))
 
     def wait(self, want: Callable[[dt.Transfer], bool], timeout_s: float = 10.0) -> dt.Transfer | None:
         end = time.monotonic() + timeout_s

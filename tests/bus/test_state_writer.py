@@ -16,6 +16,7 @@ from firmware_py import config, node
 from firmware_py.node import ControllerNode
 from firmware_py.params import STATE_FILE
 from firmware_py.wire import transfer
+from tests.dronecan_client import service_request
 
 NODE_ID, CLIENT_ID = 42, 100
 EXECUTE_OPCODE = dronecan.uavcan.protocol.param.ExecuteOpcode
@@ -24,16 +25,8 @@ SLOW_WRITE_S = 0.3
 
 def save_request_frames() -> list[can.Message]:
     """ExecuteOpcode SAVE from the client to the controller, serialised by the dronecan package itself."""
-    frames = dronecan.transport.Transfer(
-        transfer_id=7,
-        source_node_id=CLIENT_ID,
-        dest_node_id=NODE_ID,
-        service_not_message=True,
-        request_not_response=True,
-        transfer_priority=transfer.PRIORITY_MEDIUM,
-        payload=EXECUTE_OPCODE.Request(opcode=EXECUTE_OPCODE.Request().OPCODE_SAVE),
-    ).to_frames()
-    return [can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True) for f in frames]
+    save = EXECUTE_OPCODE.Request(opcode=EXECUTE_OPCODE.Request().OPCODE_SAVE)
+    return service_request(save, 7, CLIENT_ID, NODE_ID, transfer.PRIORITY_MEDIUM)
 
 
 def is_reply(msg: can.Message) -> bool:

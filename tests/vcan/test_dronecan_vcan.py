@@ -47,6 +47,7 @@ from firmware_py.wire.codec import Accepted, Decoder
 from firmware_py.wire.messages import RudderCmd
 from hil.orchestrate import HilRun, controller_settings
 from testbed import forkserver
+from tests.dronecan_client import service_request
 
 pytestmark = pytest.mark.vcan
 ROOT = Path(__file__).resolve().parents[2]
@@ -105,17 +106,9 @@ class Client:
     def request(self, payload: object, timeout_s: float = 20.0) -> object:
         """A service request to the controller, by ``dronecan``'s ``Transfer.to_frames``; its response."""
         tid = self.tid
-        frames = dt.Transfer(
-            transfer_id=tid,
-            source_node_id=CLIENT,
-            dest_node_id=CONTROLLER,
-            service_not_message=True,
-            request_not_response=True,
-            payload=payload,
-        ).to_frames()
         self.tid = (tid + 1) % 32
-        for f in frames:
-            self.bus.send(can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True))
+        for msg in service_request(payload, tid, CLIENT, CONTROLLER):
+            self.bus.send(msg)
         name = payload._type.full_name  # type: ignore[attr-defined]
 
         def mine(t: dt.Transfer) -> bool:
