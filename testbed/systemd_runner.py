@@ -77,6 +77,7 @@ from testbed.vcan_runner import (
     UML_MODULES,
     RunnerError,
     _kill_group,
+    build_uml_argv,
     ensure_uml_tooling,
     ensure_vm_tooling,
 )
@@ -110,7 +111,6 @@ RATE_HZ = GUEST_RATE_HZ["qemu"]
 LAW = "tde-ismc-smooth"
 #: the overlay module the UML guest loads beside the CAN modules (the guest's /etc is an overlay on hostfs)
 UML_OVERLAY_MODULE = "fs/overlayfs/overlay.ko"
-UML_MEMORY = "2G"
 #: PID 1 of the guest: this machine's own systemd
 SYSTEMD = Path("/lib/systemd/systemd")
 
@@ -384,25 +384,6 @@ def uml_init_script(scratch: Path, modules: list[Path]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def uml_argv(kernel: Path, scratch: Path) -> list[str]:
-    """``linux.uml`` on the host's root file system through hostfs, **read-only** (the guest's writable places
-    are tmpfs mounts and the phase's share), the console on its stdout, ``scratch/init.sh`` as PID 1."""
-    return [
-        str(kernel),
-        f"mem={UML_MEMORY}",
-        "rootfstype=hostfs",
-        "rootflags=/",
-        "ro",
-        "loglevel=3",
-        f"uml_dir={scratch}",
-        "umid=duav-systemd",
-        "con=null",
-        "con0=null,fd:1",
-        "ssl=null",
-        f"init={scratch / 'init.sh'}",
-    ]
-
-
 def guest_argv(kind: str, scratch: Path) -> list[str]:
     """The command that boots the phase's guest of ``kind`` (its tooling installed if missing)."""
     if kind == "uml":
@@ -413,7 +394,8 @@ def guest_argv(kind: str, scratch: Path) -> list[str]:
         init = scratch / "init.sh"
         init.write_text(uml_init_script(scratch, [*tools.modules, kernel_dir / UML_OVERLAY_MODULE]))
         init.chmod(0o755)
-        return uml_argv(tools.kernel, scratch)
+        # the host's root read-only: the guest's writable places are tmpfs mounts and the phase's share
+        return build_uml_argv(tools, init, scratch, read_only=True, umid="duav-systemd")
     tools = ensure_vm_tooling()
     return vng_argv(tools.vng, tools.kernel, scratch)
 

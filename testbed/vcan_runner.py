@@ -456,21 +456,24 @@ def build_uml_init(
     return "\n".join([*prologue, *body, "sync", "exec busybox poweroff -f"]) + "\n"
 
 
-def build_uml_argv(tools: UmlTooling, init: Path, scratch: Path) -> list[str]:
-    """Return the argv of ``linux.uml`` booting the host's filesystem (hostfs, read-write) with ``init`` as PID 1.
+def build_uml_argv(
+    tools: UmlTooling, init: Path, scratch: Path, *, read_only: bool = False, umid: str = "duav-vcan"
+) -> list[str]:
+    """Return the argv of ``linux.uml`` booting the host's filesystem (hostfs, read-write, or ``read_only``) with
+    ``init`` as PID 1.
 
     Console 0 is the host's stdout, console 1 its stderr, no other terminals; the kernel's own messages stay
-    off the console below errors (``loglevel=3``); UML's control files go to ``scratch``.
+    off the console below errors (``loglevel=3``); UML's control files go to ``scratch``, under ``umid``.
     """
     return [
         str(tools.kernel),
         f"mem={UML_MEMORY}",
         "rootfstype=hostfs",
         "rootflags=/",
-        "rw",
+        "ro" if read_only else "rw",
         "loglevel=3",
         f"uml_dir={scratch}",
-        "umid=duav-vcan",
+        f"umid={umid}",
         "con=null",
         "con0=null,fd:1",
         "con1=null,fd:2",

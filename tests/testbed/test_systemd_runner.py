@@ -21,6 +21,7 @@ import pytest
 from firmware_py import config
 from testbed import systemd_guest as guest
 from testbed import systemd_runner as sr
+from testbed import vcan_runner
 
 ROOT = Path(__file__).resolve().parents[2]
 DATA = ROOT / "tests" / "data" / "systemd"
@@ -133,7 +134,8 @@ def test_the_vm_shares_the_phase_directory_and_passes_the_generator_path(tmp_pat
 
 
 def test_the_uml_guest_boots_the_hosts_root_read_only_with_systemd_as_pid1(tmp_path: Path) -> None:
-    argv = sr.uml_argv(Path("/usr/bin/linux.uml"), tmp_path)
+    tools = vcan_runner.UmlTooling(Path("/usr/bin/linux.uml"), ())
+    argv = sr.build_uml_argv(tools, tmp_path / "init.sh", tmp_path, read_only=True, umid="duav-systemd")
     assert argv[0] == "/usr/bin/linux.uml"
     assert {"rootfstype=hostfs", "rootflags=/", "ro"} <= set(argv) and "rw" not in argv
     assert f"init={tmp_path}/init.sh" in argv and f"uml_dir={tmp_path}" in argv
