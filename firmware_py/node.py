@@ -186,6 +186,7 @@ class ControllerNode:
         self.stopping = False
         self._overrun_warning = Throttled(log)
         self._error_frame_warning = Throttled(log)
+        self._fault_warning = Throttled(log)  # feedback flapping around its timeout while DISARMED: at most 1/s
         self._take = self._receive_now  # what ``drain`` hands each frame to (bound once, not per tick)
         # tde-preview's plans: made by the planner service off this thread; the configured ones before READY=1
         self.planner = planner if planner is not None else PlanService()
@@ -287,7 +288,9 @@ class ControllerNode:
             if self._ready:  # the first tick's state goes out with READY=1
                 self.notifier.status(self.status_text())
         elif causes & ~self._causes:  # a reason for FAILSAFE raised with no change of state (in FAILSAFE already)
-            log.info("fault %r raised, state %s", CtrlFault(causes & ~self._causes), self.core.state.name)
+            self._fault_warning.warning(
+                "fault %r raised, state %s", CtrlFault(causes & ~self._causes), self.core.state.name
+            )
         self._causes = causes
         if self.core.sysid_events:  # an excitation started, ended or was refused (rare)
             for event in self.core.sysid_events:
